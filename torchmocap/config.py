@@ -1,0 +1,223 @@
+"""Typed run configuration, in the style of training jobs.
+
+A run is described by :class:`RunConfig`, an OmegaConf structured config. YAML files in
+``configs/`` and dotted ``key=value`` overrides on the command line are merged onto the defaults
+with validation: an unknown key raises :class:`~torchmocap.errors.ConfigError` naming the key, and
+a value of the wrong type names the key and the value. The resolved config is saved as plain YAML
+into the run folder; loading that file back reproduces the run.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from .errors import ConfigError
+
+
+@dataclass
+class SilhouetteConfig:
+    method: str = "auto"
+    """auto | masks | plate | median | mediapipe. auto: the capture's silhouettes/ if present, else
+    its background plates if present, else a temporal-median plate."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Overrides of :class:`torchmocap.silhouettes.SilhouetteParams` fields (thresholds, morphology,
+    components), e.g. ``silhouettes.params.intensity_threshold=0.12``."""
+    median_frames: int = 25
+    """Frames sampled for the temporal-median background when there is no plate."""
+    mediapipe_threshold: float = 0.5
+    """Person probability above which a pixel is foreground (learned segmenter)."""
+    mediapipe_complexity: int = 1
+    """BlazePose model complexity 0, 1 or 2 (learned segmenter)."""
+
+
+@dataclass
+class HullConfig:
+    voxel_size: float = 0.02
+    """Finest voxel edge, metres."""
+    bounds: Optional[list[float]] = None
+    """Carving volume [xmin, ymin, zmin, xmax, ymax, zmax] in metres; None: from the cameras'
+    common view, clipped to ``max_extent`` around the origin."""
+    max_extent: list[float] = field(default_factory=lambda: [2.5, 2.5, 2.2])
+    """Size (x, y, z) of the default volume centred on the origin, the floor at z = 0."""
+    min_views: int = 2
+    """A voxel is kept only if at least this many cameras see it, and none sees it as background."""
+    coarse_to_fine: bool = True
+    """Use the coarse-to-fine carve (identical result to the dense carve, faster)."""
+    max_surface_points: int = 15000
+    """Hull surface points passed to the tracker per frame (evenly thinned beyond this)."""
+    coarse_voxel_size: float = 0.05
+    """Voxel size of the coarse first pass that finds the carving volume when ``bounds`` is None."""
+    coarse_frames: int = 5
+    """Evenly spaced frames carved by the coarse first pass."""
+    margin: float = 0.25
+    """Padding (m) around the coarse pass's box of the subject."""
+
+
+@dataclass
+class BodyConfig:
+    model: Optional[int] = None
+    """Repository model index; None selects by stature and volume."""
+    select_frames: int = 5
+    """Number of first valid frames whose hull stature and volume choose the model."""
+    sex: Optional[str] = None
+    """Restrict selection to 'female' or 'male'."""
+    num_points: int = 3000
+    """Model surface points used by the ICP."""
+    hull_volume_factor: float = 1.0
+    """The hull's volume is divided by this before matching it to model volumes (a visual hull
+    over-estimates the body, more with fewer cameras and coarser voxels)."""
+
+
+@dataclass
+class ICPConfig:
+    iterations: int = 15
+    """Gauss-Newton iterations per frame (fresh correspondences each)."""
+    w_point: float = 1.0
+    """Weight w_H of the point term."""
+    w_joint: float = 10.0
+    """Global weight w_G of the soft-joint term."""
+    joint_weights: dict[str, float] = field(default_factory=dict)
+    """Per-joint multipliers of w_G, by joint name."""
+    hard_joints: bool = False
+    """Hard-joint mode: w_G = 1e6, for comparison."""
+    backend: str = "kdtree"
+    """Nearest-neighbour backend: kdtree | voxel | brute."""
+    max_distance: float = 0.10
+    """Correspondences farther than this (m) are rejected."""
+    symmetric: bool = True
+    """Also use hull -> model correspondences."""
+    max_normal_angle_deg: Optional[float] = None
+    """Reject pairs whose normals differ by more than this (degrees); None: off."""
+    init: str = "centroid"
+    """First frame: centroid (heading from the centre-of-volume trajectory, hypotheses when the
+    subject does not travel) or hypotheses (always try ``heading_hypotheses`` yaws)."""
+    heading_hypotheses: int = 8
+    """Yaw hypotheses solved as one batch on the first frame."""
+    first_frame_iterations: int = 40
+    """ICP iterations on the first frame."""
+    constant_velocity: bool = True
+    """Predict each frame from the two before it."""
+    damping: float = 1e-3
+    """Levenberg damping."""
+
+
+@dataclass
+class OutputConfig:
+    overlays: bool = True
+    """Write overlay PNGs of the tracked model on camera frames."""
+    overlay_frames: int = 3
+    """Number of frames with overlays."""
+    overlay_video: bool = False
+    """Also write an overlay video of the first camera."""
+    plots: bool = True
+    """Write PNG plots and report.md."""
+
+
+@dataclass
+class RunConfig:
+    device: str = "cpu"
+    """cpu or cuda."""
+    dtype: str = "float32"
+    """float32 or float64 for the tensor stages (the normal equations are always float64)."""
+    batch_size: int = 8
+    """Frames per batch in the silhouette, hull and tracking stages."""
+    start: int = 0
+    """First frame."""
+    stop: Optional[int] = None
+    """One past the last frame (None: all)."""
+    seed: int = 0
+    silhouettes: SilhouetteConfig = field(default_factory=SilhouetteConfig)
+    hull: HullConfig = field(default_factory=HullConfig)
+    body: BodyConfig = field(default_factory=BodyConfig)
+    icp: ICPConfig = field(default_factory=ICPConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+def _merge(base: Any, other: Any, source: str) -> Any:
+    try:
+        return OmegaConf.merge(base, other)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or ""
+        msg = str(e).splitlines()[0]
+        if "not in struct" in msg or "Key '" in msg and "not" in msg:
+            raise ConfigError(f"{source}: unknown config key '{key}'") from None
+        raise ConfigError(f"{source}: invalid value for '{key}': {msg}") from None
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> RunConfig:
+    """Build a validated :class:`RunConfig` from defaults, an optional YAML file and overrides.
+
+    Args:
+        path: a YAML file with any subset of the fields.
+        overrides: dotted ``key=value`` strings, e.g. ``icp.w_joint=5``.
+
+    Raises:
+        ConfigError: naming the unknown key or the bad value and where it came from.
+    """
+    cfg = OmegaConf.structured(RunConfig)
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            y = OmegaConf.load(p)
+        except Exception as e:  # yaml errors
+            raise ConfigError(f"{p}: not valid YAML ({e})") from None
+        cfg = _merge(cfg, y, str(p))
+    for o in overrides:
+        if "=" not in o:
+            raise ConfigError(f"override {o!r} is not key=value")
+        try:
+            dot = OmegaConf.from_dotlist([o])
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"override {o!r}: {e}") from None
+        cfg = _merge(cfg, dot, f"override {o!r}")
+    obj = OmegaConf.to_object(cfg)
+    validate(obj)
+    return obj
+
+
+def validate(cfg: RunConfig) -> None:
+    """Check values that types alone cannot (choices and ranges)."""
+    choices = {
+        "device": (cfg.device.split(":")[0], ("cpu", "cuda")),
+        "dtype": (cfg.dtype, ("float32", "float64")),
+        "silhouettes.method": (cfg.silhouettes.method, ("auto", "masks", "plate", "median", "mediapipe")),
+        "icp.backend": (cfg.icp.backend, ("kdtree", "voxel", "brute")),
+        "icp.init": (cfg.icp.init, ("centroid", "hypotheses")),
+    }
+    for key, (val, ok) in choices.items():
+        if val not in ok:
+            raise ConfigError(f"config key '{key}': {val!r} is not one of {list(ok)}")
+    if cfg.hull.voxel_size <= 0:
+        raise ConfigError(f"config key 'hull.voxel_size' must be positive, got {cfg.hull.voxel_size}")
+    if cfg.batch_size < 1:
+        raise ConfigError(f"config key 'batch_size' must be >= 1, got {cfg.batch_size}")
+    if cfg.hull.bounds is not None and len(cfg.hull.bounds) != 6:
+        raise ConfigError("config key 'hull.bounds' must be [xmin, ymin, zmin, xmax, ymax, zmax]")
+    from dataclasses import fields
+
+    from .names import JOINTS
+    from .silhouettes import SilhouetteParams
+
+    known = {f.name for f in fields(SilhouetteParams)}
+    for k in cfg.silhouettes.params:
+        if k not in known:
+            raise ConfigError(f"unknown config key 'silhouettes.params.{k}'; known: {sorted(known)}")
+
+    for j in cfg.icp.joint_weights:
+        if j not in JOINTS:
+            raise ConfigError(f"config key 'icp.joint_weights.{j}': unknown joint; known: {list(JOINTS)}")
+
+
+def to_yaml(cfg: RunConfig) -> str:
+    """The resolved config as plain YAML (no Python objects)."""
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+
+
+def save_config(cfg: RunConfig, path: str | Path) -> None:
+    Path(path).write_text(to_yaml(cfg))
