@@ -1,0 +1,376 @@
+"""Segment anatomical frames and Grood–Suntay joint angles.
+
+Convention:
+    A segment's anatomical frame is a (4, 4) homogeneous transform whose rotation columns are
+    (X = anterior, Y = the subject's LEFT, Z = proximal, i.e. along the long axis towards the
+    parent). This is the Plug-in Gait / CGM ``<SEG>O/A/L/P`` convention: Y points to the
+    subject's left on BOTH sides. The foot follows the same rule literally: its Z runs from the
+    toe towards the ankle (posterior), so its X = Y × Z points dorsally (up) in neutral stance,
+    exactly like the Plug-in Gait foot frame.
+
+    Tracked segment poses are (T, S, 4, 4) world-from-rest transforms; the world anatomical
+    frame of a segment is ``pose @ rest_anatomical_frame``.
+
+    Joint angles follow the Grood–Suntay joint coordinate system, which for these axes is the
+    Cardan sequence Y–X'–Z'' of the distal frame relative to the proximal one
+    (``R = Rp^T Rd = Ry(a) Rx(b) Rz(c)``): ``a`` about the proximal medio-lateral axis,
+    ``b`` about the floating axis, ``c`` about the distal long axis. Outputs are in degrees as
+    (flexion, adduction, rotation) with Plug-in Gait signs: flexion (hip, knee), dorsiflexion
+    (ankle) positive; adduction / varus positive; internal rotation positive, for both sides.
+    The ankle reproduces Plug-in Gait's ``LAnkleAngles``/``RAnkleAngles`` exactly (see
+    :func:`joint_angles`); its second angle is the rotation about the foot's long axis with
+    Plug-in Gait's sign, which reads NEGATIVE for a foot rolled so that the sole faces medially
+    (inversion) on both sides. The angles are computed with ``atan2`` and stay finite through
+    ±90°.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import torch
+
+from .errors import ShapeError, TorchmocapError, check_shape
+from .names import JOINT_SEGMENTS, SEGMENT_INDEX, SEGMENTS
+
+__all__ = [
+    "LOWER_LIMB_JOINTS",
+    "JOINT_TYPES",
+    "segment_frames",
+    "frames_from_points",
+    "cardan_yxz",
+    "joint_angles",
+    "shoulder_angles_isb",
+    "all_joint_angles",
+    "angles_from_poses",
+]
+
+LOWER_LIMB_JOINTS: tuple[str, ...] = (
+    "left_knee",
+    "right_knee",
+    "left_hip",
+    "right_hip",
+    "left_ankle",
+    "right_ankle",
+)
+"""The six lower-limb joints reported by default (the angles CSV order)."""
+
+# Sign of the raw Cardan angles (a, b, c) that gives (flexion, adduction, internal rotation).
+# a > 0 tilts the distal long axis (Z, pointing proximally) anteriorly: knee flexion, but hip /
+# shoulder / elbow / wrist extension (the ankle has its own Plug-in Gait mapping, see
+# joint_angles). b > 0 tilts it towards the subject's right:
+# adduction of a right limb, abduction of a left limb. c > 0 turns the distal anterior axis to
+# the subject's left: internal rotation of a right limb, external of a left limb.
+_FLEXION_SIGN = {
+    "knee": 1.0,
+    "hip": -1.0,
+    "ankle": -1.0,  # unused: listed so that "ankle" is a known joint type
+    "shoulder": -1.0,
+    "elbow": -1.0,
+    "wrist": -1.0,
+}
+_SIDE_SIGN = {"left": -1.0, "right": 1.0}
+JOINT_TYPES: tuple[str, ...] = tuple(_FLEXION_SIGN)
+
+
+def _as_tensor(x, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x
+    try:
+        t = torch.as_tensor(x)
+    except (TypeError, ValueError) as err:
+        raise ShapeError(f"{name}: expected a tensor or array, got {type(x).__name__}") from err
+    return t if t.is_floating_point() else t.to(torch.float64)
+
+
+def segment_frames(poses: torch.Tensor, rest_frames: torch.Tensor) -> torch.Tensor:
+    """World anatomical frames of tracked segments.
+
+    Args:
+        poses: (T, S, 4, 4) or (S, 4, 4) world-from-rest segment transforms.
+        rest_frames: (S, 4, 4) anatomical frames of the segments in the rest pose.
+
+    Returns:
+        (T, S, 4, 4) or (S, 4, 4) world anatomical frames ``poses @ rest_frames``, in the
+        dtype and on the device of ``poses``.
+    """
+    poses = _as_tensor(poses, "poses")
+    rest_frames = _as_tensor(rest_frames, "rest_frames")
+    check_shape(poses, ["*", "S", "4", "4"], "poses")
+    check_shape(rest_frames, ["S", "4", "4"], "rest_frames")
+    if poses.dim() not in (3, 4):
+        raise ShapeError(f"poses: expected shape (T, S, 4, 4) or (S, 4, 4), got {tuple(poses.shape)}")
+    if poses.shape[-3] != rest_frames.shape[0]:
+        raise ShapeError(
+            f"rest_frames: expected {poses.shape[-3]} segments to match poses, "
+            f"got {rest_frames.shape[0]}"
+        )
+    return poses @ rest_frames.to(device=poses.device, dtype=poses.dtype)
+
+
+def _normalize(v: torch.Tensor, eps: float) -> torch.Tensor:
+    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    bad = ~(n > eps)  # also catches NaN
+    out = v / n.clamp_min(eps)
+    return out.masked_fill(bad, float("nan"))
+
+
+def frames_from_points(
+    origin: torch.Tensor,
+    anterior: torch.Tensor | None,
+    left: torch.Tensor | None,
+    proximal: torch.Tensor,
+    eps: float = 1e-9,
+) -> torch.Tensor:
+    """Orthonormal anatomical frames from an origin and three axis points (Plug-in Gait style).
+
+    Z is the unit vector origin -> proximal. Y is origin -> left made orthogonal to Z
+    (Gram–Schmidt), and X = Y × Z. When ``left`` is None, X comes from origin -> anterior
+    made orthogonal to Z and Y = Z × X. Any frame with a missing (NaN) or degenerate input is
+    all NaN (a gap); the bottom row of valid frames is (0, 0, 0, 1).
+
+    Args:
+        origin: (..., 3) segment origins (for example ``LFEO``).
+        anterior: (..., 3) points along the anterior axis (``LFEA``), or None.
+        left: (..., 3) points along the axis to the subject's left (``LFEL``), or None.
+        proximal: (..., 3) points along the proximal axis (``LFEP``).
+        eps: axis lengths at or below this are treated as degenerate.
+
+    Returns:
+        (..., 4, 4) frames, dtype and device of ``origin``.
+    """
+    origin = _as_tensor(origin, "origin")
+    check_shape(origin, ["*", "3"], "origin")
+    proximal = _as_tensor(proximal, "proximal").to(origin)
+    if proximal.shape != origin.shape:
+        raise ShapeError(f"proximal: expected shape {tuple(origin.shape)}, got {tuple(proximal.shape)}")
+    if left is None and anterior is None:
+        raise ShapeError("frames_from_points: give at least one of 'left' or 'anterior'")
+    work = torch.float64 if origin.dtype != torch.float64 else origin.dtype
+    o = origin.to(work)
+    z = _normalize(proximal.to(work) - o, eps)
+    if left is not None:
+        left = _as_tensor(left, "left").to(origin)
+        if left.shape != origin.shape:
+            raise ShapeError(f"left: expected shape {tuple(origin.shape)}, got {tuple(left.shape)}")
+        y = left.to(work) - o
+        y = _normalize(y - (y * z).sum(-1, keepdim=True) * z, eps)
+        x = torch.linalg.cross(y, z, dim=-1)
+    else:
+        anterior = _as_tensor(anterior, "anterior").to(origin)
+        if anterior.shape != origin.shape:
+            raise ShapeError(
+                f"anterior: expected shape {tuple(origin.shape)}, got {tuple(anterior.shape)}"
+            )
+        x = anterior.to(work) - o
+        x = _normalize(x - (x * z).sum(-1, keepdim=True) * z, eps)
+        y = torch.linalg.cross(z, x, dim=-1)
+    frame = torch.zeros(origin.shape[:-1] + (4, 4), dtype=work, device=origin.device)
+    frame[..., :3, 0] = x
+    frame[..., :3, 1] = y
+    frame[..., :3, 2] = z
+    frame[..., :3, 3] = o
+    frame[..., 3, 3] = 1.0
+    gap = ~torch.isfinite(frame[..., :3, :]).all(dim=-1).all(dim=-1)
+    frame = frame.masked_fill(gap[..., None, None], float("nan"))
+    return frame.to(origin.dtype)
+
+
+def _rotation_part(m: torch.Tensor, name: str) -> torch.Tensor:
+    m = _as_tensor(m, name)
+    if m.dim() < 2 or tuple(m.shape[-2:]) not in ((3, 3), (4, 4)):
+        raise ShapeError(f"{name}: expected shape (..., 4, 4) or (..., 3, 3), got {tuple(m.shape)}")
+    return m[..., :3, :3]
+
+
+def cardan_yxz(rotation: torch.Tensor) -> torch.Tensor:
+    """Intrinsic Y–X'–Z'' Cardan angles of rotation matrices.
+
+    Args:
+        rotation: (..., 3, 3) rotation matrices ``R = Ry(a) Rx(b) Rz(c)``.
+
+    Returns:
+        (..., 3) angles (a, b, c) in radians, with b in [-pi/2, pi/2]; computed with atan2 so
+        that b = ±pi/2 (gimbal lock) stays finite (then a + c or a - c is what is defined).
+    """
+    r = rotation
+    a = torch.atan2(r[..., 0, 2], r[..., 2, 2])
+    b = torch.atan2(-r[..., 1, 2], torch.hypot(r[..., 1, 0], r[..., 1, 1]))
+    c = torch.atan2(r[..., 1, 0], r[..., 1, 1])
+    return torch.stack([a, b, c], dim=-1)
+
+
+def _parse_joint(joint: str, side: str | None) -> tuple[str, str]:
+    j = joint.lower()
+    for s in ("left", "right"):
+        if j.startswith(s + "_"):
+            if side is not None and side.lower() != s:
+                raise TorchmocapError(f"joint_angles: joint {joint!r} contradicts side={side!r}")
+            side, j = s, j[len(s) + 1:]
+    if j not in _FLEXION_SIGN:
+        raise TorchmocapError(
+            f"joint_angles: unknown joint {joint!r}; expected one of {sorted(_FLEXION_SIGN)}"
+        )
+    if side is None or side.lower() not in _SIDE_SIGN:
+        raise TorchmocapError(f"joint_angles: side must be 'left' or 'right', got {side!r}")
+    return j, side.lower()
+
+
+def joint_angles(
+    proximal: torch.Tensor,
+    distal: torch.Tensor,
+    joint: str,
+    side: str | None = None,
+) -> torch.Tensor:
+    """Grood–Suntay joint angles with Plug-in Gait signs.
+
+    The distal frame is expressed in the proximal one, ``R = Rp^T Rd``, and decomposed as
+    ``Ry(a) Rx(b) Rz(c)`` (:func:`cardan_yxz`): flexion about the proximal Y (medio-lateral)
+    axis, ab/adduction about the floating axis, rotation about the distal Z (long) axis. This
+    is the Grood–Suntay JCS for hip, knee and ankle and the ISB JCS for elbow and wrist
+    (flexion axis of the proximal segment, long axis of the distal one); the shoulder uses the
+    same flexion-first sequence here; see :func:`shoulder_angles_isb` for ISB's Y–X–Y
+    (plane of elevation, elevation, axial rotation) sequence.
+
+    Ankle (Plug-in Gait): the foot frame keeps its own axes (Z toe -> ankle along the foot's
+    long axis, X dorsal), so the same Y–X'–Z'' sequence gives dorsiflexion about the tibia's
+    Y axis with a 90° offset (foot perpendicular to the shank reads 0°), a rotation about the
+    foot's long axis (c) and one about the floating axis, close to the tibia's long axis (b):
+    ``(dorsiflexion, s·c, s·b)`` with dorsiflexion ``-(a + 90°)`` wrapped to (-180°, 180°]
+    and s = +1 right, -1 left, the order and signs of ``LAnkleAngles``. Toe-in reads as
+    positive (internal) rotation; a foot rolled so that its sole faces medially (inversion)
+    reads negative in the second angle, on both sides (Plug-in Gait's sign).
+
+    Args:
+        proximal: (..., 4, 4) or (..., 3, 3) anatomical frames of the proximal segment.
+        distal: (..., 4, 4) or (..., 3, 3) anatomical frames of the distal segment, same
+            leading dimensions.
+        joint: "knee", "hip", "ankle", "shoulder", "elbow" or "wrist", optionally prefixed
+            with the side ("left_knee").
+        side: "left" or "right" (may be omitted when ``joint`` carries the side).
+
+    Returns:
+        (..., 3) angles in degrees (flexion, adduction, internal rotation), dtype and device
+        of ``proximal``; computed in float64. NaN where either frame is NaN.
+    """
+    kind, side = _parse_joint(joint, side)
+    rp = _rotation_part(proximal, "proximal")
+    rd = _rotation_part(distal, "distal")
+    if rp.shape != rd.shape:
+        raise ShapeError(
+            f"distal: expected the leading shape of proximal {tuple(rp.shape[:-2])}, "
+            f"got {tuple(rd.shape[:-2])}"
+        )
+    out_dtype = rp.dtype if rp.is_floating_point() else torch.float64
+    rp64 = rp.to(torch.float64)
+    rd64 = rd.to(device=rp.device, dtype=torch.float64)
+    rel = rp64.transpose(-1, -2) @ rd64
+    a, b, c = cardan_yxz(rel).unbind(-1)
+    s = _SIDE_SIGN[side]
+    if kind == "ankle":
+        flex = -(a + math.pi / 2)
+        flex = torch.where(flex <= -math.pi, flex + 2 * math.pi, flex)  # wrap to (-pi, pi]
+        out = torch.stack([flex, s * c, s * b], dim=-1)
+    else:
+        out = torch.stack([_FLEXION_SIGN[kind] * a, s * b, s * c], dim=-1)
+    return torch.rad2deg(out).to(out_dtype)
+
+
+_MIRROR_Y = (1.0, -1.0, 1.0)
+
+
+def shoulder_angles_isb(thorax: torch.Tensor, humerus: torch.Tensor, side: str) -> torch.Tensor:
+    """ISB-style shoulder angles: plane of elevation, elevation, axial rotation.
+
+    The ISB (Wu et al. 2005) humerus-to-thorax sequence Y–X–Y, written with our long axis Z:
+    ``R = Rp^T Rd = Rz(alpha) Rx(beta) Rz(gamma)``. A right arm is first mirrored through the
+    sagittal plane so that both sides read the same: plane of elevation 0° = abduction in the
+    frontal plane, +90° = forward flexion; elevation 0° = arm along the trunk, 90° = horizontal;
+    axial rotation internal positive. With the arm along the trunk (elevation 0, the sequence's
+    gimbal lock) the plane of elevation is set to 0 and the whole twist goes to axial rotation.
+
+    Args:
+        thorax: (..., 4, 4) or (..., 3, 3) trunk anatomical frames.
+        humerus: (..., 4, 4) or (..., 3, 3) upper-arm anatomical frames.
+        side: "left" or "right".
+
+    Returns:
+        (..., 3) degrees (plane of elevation, elevation, axial rotation), dtype of ``thorax``.
+    """
+    _, side = _parse_joint("shoulder", side)
+    rp = _rotation_part(thorax, "thorax")
+    rd = _rotation_part(humerus, "humerus")
+    if rp.shape != rd.shape:
+        raise ShapeError(f"humerus: expected the leading shape {tuple(rp.shape[:-2])}, got {tuple(rd.shape[:-2])}")
+    out_dtype = rp.dtype if rp.is_floating_point() else torch.float64
+    rel = rp.to(torch.float64).transpose(-1, -2) @ rd.to(device=rp.device, dtype=torch.float64)
+    if side == "right":  # mirror: M rel M with M = diag(1, -1, 1) (frames M F M stay proper)
+        m = torch.tensor(_MIRROR_Y, dtype=torch.float64, device=rp.device)
+        rel = m[:, None] * rel * m[None, :]
+    sb = torch.hypot(rel[..., 0, 2], rel[..., 1, 2])
+    beta = torch.atan2(sb, rel[..., 2, 2])
+    lock = sb < 1e-12
+    alpha = torch.where(lock, torch.zeros_like(beta), torch.atan2(rel[..., 0, 2], -rel[..., 1, 2]))
+    gamma = torch.where(
+        lock,
+        torch.atan2(rel[..., 1, 0], rel[..., 0, 0]),
+        torch.atan2(rel[..., 2, 0], rel[..., 2, 1]),
+    )
+    out = torch.stack([-alpha, beta, -gamma], dim=-1)
+    return torch.rad2deg(out).to(out_dtype)
+
+
+def all_joint_angles(
+    frames: Mapping[str, torch.Tensor],
+    joints: Sequence[str] = LOWER_LIMB_JOINTS,
+    strict: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Joint angles for several joints from per-segment frames.
+
+    Args:
+        frames: segment name (``names.SEGMENTS``, e.g. "left_thigh") -> (T, 4, 4) or
+            (T, 3, 3) world anatomical frames.
+        joints: joint names (``names.JOINTS``); default the six lower-limb joints.
+        strict: if True a joint whose segments are missing raises; otherwise it is skipped.
+
+    Returns:
+        joint name -> (T, 3) degrees (flexion, adduction, internal rotation).
+    """
+    out: dict[str, torch.Tensor] = {}
+    for j in joints:
+        if j not in JOINT_SEGMENTS:
+            raise TorchmocapError(f"all_joint_angles: unknown joint {j!r}")
+        p, d = JOINT_SEGMENTS[j]
+        if p not in frames or d not in frames:
+            if strict:
+                missing = [s for s in (p, d) if s not in frames]
+                raise TorchmocapError(
+                    f"all_joint_angles: joint {j!r} needs segment frames {missing}, "
+                    f"available: {sorted(frames)}"
+                )
+            continue
+        out[j] = joint_angles(frames[p], frames[d], j)
+    return out
+
+
+def angles_from_poses(
+    poses: torch.Tensor,
+    rest_frames: torch.Tensor,
+    joints: Sequence[str] = LOWER_LIMB_JOINTS,
+) -> torch.Tensor:
+    """Joint angles of a tracked sequence.
+
+    Args:
+        poses: (T, 15, 4, 4) world-from-rest segment transforms (``names.SEGMENTS`` order).
+        rest_frames: (15, 4, 4) rest anatomical frames.
+        joints: K joint names.
+
+    Returns:
+        (T, K, 3) degrees (flexion, adduction, internal rotation).
+    """
+    poses = _as_tensor(poses, "poses")
+    check_shape(poses, ["T", str(len(SEGMENTS)), "4", "4"], "poses")
+    world = segment_frames(poses, rest_frames)
+    frames = {name: world[:, SEGMENT_INDEX[name]] for name in SEGMENTS}
+    ang = all_joint_angles(frames, joints)
+    return torch.stack([ang[j] for j in joints], dim=1)
