@@ -1,0 +1,53 @@
+"""Rebuild ``torchmocap/data/repository.npz`` from anny (needs ``pip install anny``).
+
+Usage:
+    python scripts/build_repository.py [--out torchmocap/data/repository.npz] [--cache DIR]
+        [--batch 16]
+    python scripts/build_repository.py --figure [--ansur ../shared/data/anthropometry]
+        (Figure 2 only, from the existing artefact; no anny needed)
+
+The first run builds anny's cache (~75 s, ~0.8 GB; ``--cache`` or ``ANNY_CACHE_DIR`` moves it).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchmocap.body.build import build_repository, plot_figure2  # noqa: E402
+from torchmocap.body.repository import load_repository  # noqa: E402
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=ROOT / "torchmocap" / "data" / "repository.npz")
+    parser.add_argument("--cache", type=Path, default=None, help="anny cache directory")
+    parser.add_argument("--batch", type=int, default=16, help="phenotypes per anny call")
+    parser.add_argument("--figure", action="store_true",
+                        help="only draw docs/figures/fig2_upper_arm.png from the artefact")
+    parser.add_argument("--ansur", type=Path,
+                        default=ROOT.parent / "shared" / "data" / "anthropometry")
+    args = parser.parse_args(argv)
+    if args.figure:
+        out = ROOT / "docs" / "figures" / "fig2_upper_arm.png"
+        res = plot_figure2(load_repository(args.out), args.ansur, out)
+        for sex, r in res.items():
+            for kind, t in r.items():
+                print(f"{sex:6s} {kind:7s}: repo slope {t['repo_slope']:.3f}, ANSUR slope "
+                      f"{t['pop_slope']:.3f}, trend - regression {t['z'].min():+.2f}..."
+                      f"{t['z'].max():+.2f} residual SD (SD {t['resid_sd_mm']:.1f} mm), "
+                      f"{t['repo_mm'][0] - t['pop_mm'][0]:+.0f}..."
+                      f"{t['repo_mm'][-1] - t['pop_mm'][-1]:+.0f} mm")
+        print(f"wrote {out}")
+        return 0
+    info = build_repository(args.out, cache_dir=args.cache, batch_size=args.batch)
+    print(f"wrote {args.out}: {info['models']} models, {info['bytes'] / 1e6:.2f} MB, "
+          f"anny load {info['load_s']:.1f} s, build {info['build_s']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,563 @@
+"""Build the repository of articulated body models from anny (a build-time extra).
+
+anny (https://pypi.org/project/anny/, Apache-2.0 code, CC0 MakeHuman assets) is imported lazily:
+everything else in :mod:`torchmocap.body` works without it.
+
+Pipeline, per phenotype (batched through anny's rest model):
+
+1. anny's rest mesh (topology ``anny-noeyes-notongue``: 13,348 vertices, 26,692 triangles,
+   one closed, watertight, consistently wound surface, checked with trimesh) and its 104 bone
+   heads, in anny's frame (Z up, metres, subject facing −Y, subject's left +X).
+2. Edge conversion to the torchmocap rest frame: rotate +90° about Z (subject faces +X, left
+   +Y), put the lowest vertex on the floor (z = 0) and the hip midpoint above x = y = 0.
+3. Bones -> segments (:data:`BONE_SEGMENT`); per-segment skin weights are the sums of anny's bone
+   weights; each vertex's label is the segment of largest summed weight.
+4. Joints from bone heads (:data:`JOINT_BONE`): hip = ``upperleg01``, knee = ``lowerleg01``,
+   ankle = ``foot``, shoulder = ``upperarm01``, elbow = ``lowerarm01``, wrist = ``wrist``,
+   neck = ``neck01``, and **lumbar = the head of ``spine04``**, i.e. the joint between anny's
+   lowest spine bone ``spine05`` (which starts at the pelvis root and stays with the pelvis
+   segment) and ``spine04``; it lies 8–11 cm above the hip-joint line (about L4/L5).
+5. Rest anatomical frames (see :func:`anatomical_frames`), stature (mesh height) and volume
+   (signed divergence-theorem volume of the closed mesh, equal to ``trimesh.Trimesh.volume``),
+   both computed from the *stored* (quantised) vertices so that they match the loaded meshes.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from torchmocap import names
+from torchmocap.body.model import ArticulatedModel, mesh_volume, stature
+
+ANNY_TOPOLOGY = "anny-noeyes-notongue"
+"""anny topology used: the full body without eyes and tongue (a single watertight surface)."""
+
+PHENOTYPE_NAMES: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
+"""anny's default phenotype parameters, each in [0, 1]. anny's ``gender`` is 0 = male,
+1 = female (its blendshape anchors are ("male", "female"))."""
+
+ADULT_AGE = 0.79
+"""anny ``age`` of the repository: about 31 years on anny's morphological-age mapping
+(anny age 0.77 -> 18 y, 0.83 -> 64 y), close to the ANSUR II mean age."""
+
+REFERENCE_PHENOTYPE = np.array([0.0, ADULT_AGE, 0.5, 1 / 3, 0.36, 0.5])
+"""Phenotype of the model the surface landmarks are picked on (a man of middle height and
+average build; the nearest grid model is used)."""
+
+VERTEX_QUANTUM = 1e-4
+"""Stored vertex coordinates are int16 multiples of this (0.1 mm; range ±3.27 m)."""
+
+# anny bone (side suffix removed) -> segment (side prefix added back).
+_BONE_SEGMENT_BASE = {
+    "root": "pelvis", "pelvis": "pelvis", "spine05": "pelvis",
+    "spine04": "trunk", "spine03": "trunk", "spine02": "trunk", "spine01": "trunk",
+    "clavicle": "trunk", "shoulder01": "trunk",
+    "neck01": "head", "neck02": "head", "neck03": "head", "head": "head", "eye": "head",
+    "upperarm01": "upper_arm", "upperarm02": "upper_arm",
+    "lowerarm01": "forearm", "lowerarm02": "forearm",
+    "wrist": "hand", "finger": "hand", "metacarpal": "hand",
+    "upperleg01": "thigh", "upperleg02": "thigh",
+    "lowerleg01": "shank", "lowerleg02": "shank",
+    "foot": "foot", "toe": "foot",
+}
+
+JOINT_BONE: dict[str, str] = {
+    "lumbar": "spine04",
+    "neck": "neck01",
+    "left_shoulder": "upperarm01.L", "left_elbow": "lowerarm01.L", "left_wrist": "wrist.L",
+    "right_shoulder": "upperarm01.R", "right_elbow": "lowerarm01.R", "right_wrist": "wrist.R",
+    "left_hip": "upperleg01.L", "left_knee": "lowerleg01.L", "left_ankle": "foot.L",
+    "right_hip": "upperleg01.R", "right_knee": "lowerleg01.R", "right_ankle": "foot.R",
+}
+"""Joint -> anny bone whose head is the joint centre."""
+
+# Distal landmarks (bone heads) that orient the end segments.
+_LANDMARK_BONE = {
+    "head_top": "head",  # the skull-base bone head, ~10 cm above neck01
+    "left_hand_end": "finger3-1.L", "right_hand_end": "finger3-1.R",  # middle-finger MCP
+    "left_toe": "toe2-1.L", "right_toe": "toe2-1.R",  # second-toe MTP (the PiG TOE marker)
+}
+
+
+def bone_segment(bone: str) -> str:
+    """The torchmocap segment an anny bone belongs to (``"upperarm02.L"`` -> ``left_upper_arm``)."""
+    base, _, side = bone.partition(".")
+    key = base.split("-")[0].rstrip("0123456789") if base not in _BONE_SEGMENT_BASE else base
+    if key not in _BONE_SEGMENT_BASE:
+        raise KeyError(f"anny bone {bone!r}: no segment for it")
+    seg = _BONE_SEGMENT_BASE[key]
+    if seg in ("pelvis", "trunk", "head"):
+        return seg
+    if side not in ("L", "R"):
+        raise KeyError(f"anny bone {bone!r}: a limb bone without a .L/.R side")
+    return ("left_" if side == "L" else "right_") + seg
+
+
+def default_phenotypes() -> list[dict[str, float]]:
+    """The repository's phenotype grid: 120 adults (2 sexes × 5 heights × 4 weights × 3 muscle).
+
+    Heights are anny ``height`` values chosen to span ANSUR II statures (anny's stature is
+    linear in ``height``: about 1.353 + 1.089 h m for men, 1.219 + 1.089 h m for women at this
+    age): men 1.57–1.92 m, women 1.46–1.81 m. ``proportions`` is 0.5, ``age`` = :data:`ADULT_AGE`.
+    """
+    grid = []
+    heights = {0.0: np.linspace(0.20, 0.52, 5), 1.0: np.linspace(0.22, 0.54, 5)}
+    for gender in (0.0, 1.0):
+        for h, w, m in itertools.product(heights[gender], (0.0, 1 / 3, 2 / 3, 1.0), (0.0, 0.5, 1.0)):
+            grid.append(dict(gender=gender, age=ADULT_AGE, muscle=float(m), weight=float(w),
+                             height=float(round(h, 4)), proportions=0.5))
+    return grid
+
+
+def load_anny(cache_dir: Optional[str | Path] = None):
+    """anny's model with the repository's topology (float64, CPU).
+
+    The first call builds anny's cache (about 75 s and 0.8 GB; ``cache_dir`` or the
+    ``ANNY_CACHE_DIR`` environment variable moves it); later calls take about a second.
+    """
+    try:
+        import anny
+        import anny.paths
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("building the body repository needs anny: pip install anny") from err
+    if cache_dir is not None:
+        anny.paths.set_anny_cache_path(cache_dir)
+    return anny.Anny(topology=ANNY_TOPOLOGY, phenotypes="default")
+
+
+def _phenotype_tensor(model, phenotypes: Sequence[dict[str, float]]) -> torch.Tensor:
+    labels = list(model.phenotype_labels)
+    rows = [[float(p.get(k, 0.5)) for k in labels] for p in phenotypes]
+    return torch.tensor(rows, dtype=model.dtype, device=model.device)
+
+
+def anny_rest(model, phenotype: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """anny's rest vertices (B, V, 3) and bone heads (B, 104, 3), in anny's frame.
+
+    Args:
+        model: an ``anny.Anny``.
+        phenotype: (B, 6) values of ``model.phenotype_labels``; differentiable.
+    """
+    empty = phenotype.new_zeros(phenotype.shape[0], 0)
+    coeffs = model._get_phenotype_blendshape_coefficients(phenotype, empty, empty)
+    rest = model.get_rest_model(coeffs)
+    return rest["rest_vertices"], rest["rest_bone_heads"]
+
+
+def anny_to_world(vertices: torch.Tensor, points: torch.Tensor, hip_mid: torch.Tensor):
+    """anny's frame -> torchmocap rest frame (rotate +90° about Z, feet on the floor, hips at x=y=0).
+
+    Args:
+        vertices: (B, V, 3) in anny's frame.
+        points: (B, K, 3) other points (bone heads) in anny's frame.
+        hip_mid: (B, 3) hip midpoint in anny's frame.
+
+    Returns:
+        vertices (B, V, 3) and points (B, K, 3) in the torchmocap rest frame.
+    """
+    rot = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+                       dtype=vertices.dtype, device=vertices.device)
+    v = vertices @ rot.T
+    p = points @ rot.T
+    h = hip_mid @ rot.T
+    offset = torch.stack([-h[:, 0], -h[:, 1], -v[..., 2].amin(-1)], dim=-1).unsqueeze(-2)
+    return v + offset, p + offset
+
+
+def segment_skin_weights(model) -> torch.Tensor:
+    """anny's bone weights summed per segment, (V, S) float64, rows summing to 1."""
+    seg_of_bone = torch.tensor([names.SEGMENT_INDEX[bone_segment(b)] for b in model.bone_labels])
+    idx = model.vertex_bone_indices.long()
+    w = model.vertex_bone_weights.to(torch.float64)
+    out = torch.zeros(idx.shape[0], names.NUM_SEGMENTS, dtype=torch.float64)
+    out.scatter_add_(1, seg_of_bone[idx], w)
+    total = out.sum(1, keepdim=True)
+    if bool((total <= 0).any()):
+        raise RuntimeError("anny: some vertices have no skin weight")
+    return out / total
+
+
+def _normalize(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def anatomical_frames(joints: torch.Tensor, landmarks: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Rest anatomical frames (B, S, 4, 4) from joints and distal landmarks (rest frame, facing +X).
+
+    Each frame has columns (X = anterior, Y = subject's left, Z = proximal/long axis) and its
+    origin at the segment's proximal joint (pelvis: hip midpoint). Z is:
+
+    - pelvis: world up made orthogonal to the hip axis; Y is the hip axis (right -> left hip);
+    - trunk: lumbar -> neck; Y from the right to the left shoulder, made orthogonal to Z;
+    - head: neck -> the ``head`` bone head;
+    - limbs: distal joint -> proximal joint (e.g. knee -> hip for the thigh);
+    - hands: middle-finger MCP -> wrist; feet: second-toe MTP -> ankle (Z points posteriorly
+      and up, so the foot's X points forwards and up).
+
+    For all but pelvis and trunk, Y is the world left axis (+Y) made orthogonal to Z; then
+    X = Y × Z.
+
+    Args:
+        joints: (B, J, 3) joint centres.
+        landmarks: name -> (B, 3): ``head_top``, ``left_hand_end``, ``right_hand_end``,
+            ``left_toe``, ``right_toe``.
+    """
+    J = {n: joints[:, i] for i, n in enumerate(names.JOINTS)}
+    B = joints.shape[0]
+    up = joints.new_tensor([0.0, 0.0, 1.0]).expand(B, 3)
+    left = joints.new_tensor([0.0, 1.0, 0.0]).expand(B, 3)
+    spec = {}
+    hip_mid = 0.5 * (J["left_hip"] + J["right_hip"])
+    spec["pelvis"] = (hip_mid, None, J["left_hip"] - J["right_hip"], up)
+    spec["trunk"] = (J["lumbar"], J["neck"] - J["lumbar"],
+                     J["left_shoulder"] - J["right_shoulder"], None)
+    spec["head"] = (J["neck"], landmarks["head_top"] - J["neck"], left, None)
+    for side in ("left", "right"):
+        s = side + "_"
+        spec[s + "upper_arm"] = (J[s + "shoulder"], J[s + "shoulder"] - J[s + "elbow"], left, None)
+        spec[s + "forearm"] = (J[s + "elbow"], J[s + "elbow"] - J[s + "wrist"], left, None)
+        spec[s + "hand"] = (J[s + "wrist"], J[s + "wrist"] - landmarks[s + "hand_end"], left, None)
+        spec[s + "thigh"] = (J[s + "hip"], J[s + "hip"] - J[s + "knee"], left, None)
+        spec[s + "shank"] = (J[s + "knee"], J[s + "knee"] - J[s + "ankle"], left, None)
+        spec[s + "foot"] = (J[s + "ankle"], J[s + "ankle"] - landmarks[s + "toe"], left, None)
+    frames = torch.zeros(B, names.NUM_SEGMENTS, 4, 4, dtype=joints.dtype, device=joints.device)
+    for seg, (origin, z, y, z_hint) in spec.items():
+        if z is None:  # pelvis: Y exact, Z from the hint
+            y = _normalize(y)
+            z = _normalize(z_hint - (z_hint * y).sum(-1, keepdim=True) * y)
+        else:
+            z = _normalize(z)
+            y = _normalize(y - (y * z).sum(-1, keepdim=True) * z)
+        x = torch.linalg.cross(y, z, dim=-1)
+        i = names.SEGMENT_INDEX[seg]
+        frames[:, i, :3, 0], frames[:, i, :3, 1], frames[:, i, :3, 2] = x, y, z
+        frames[:, i, :3, 3] = origin
+        frames[:, i, 3, 3] = 1.0
+    return frames
+
+
+def surface_landmarks(vertices: torch.Tensor, joints: torch.Tensor) -> dict[str, int]:
+    """Vertex indices of ANSUR-like surface landmarks on one rest mesh (shared topology).
+
+    Used to compare the repository with ANSUR II's acromion–radiale length like for like
+    (Figure 2). Heuristics, in the rest frame (facing +X, left +Y), for each side:
+
+    - ``<side>_acromion``: the highest vertex within 2.5 cm (horizontally) of the vertical line
+      1.5 cm lateral of the shoulder joint centre (the top of the shoulder over the joint);
+    - ``<side>_radiale``: among vertices within 8 cm of the elbow joint centre whose projection
+      on the shoulder->elbow axis is within 1 cm of the elbow, the most lateral one (lateral =
+      perpendicular to the arm axis in the frontal plane, away from the body).
+
+    Args:
+        vertices: (V, 3) rest vertices of a reference model.
+        joints: (J, 3) its joints.
+    """
+    v = vertices.to(torch.float64)
+    out = {}
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        sh = joints[names.JOINT_INDEX[side + "_shoulder"]].to(torch.float64)
+        el = joints[names.JOINT_INDEX[side + "_elbow"]].to(torch.float64)
+        d = torch.hypot(v[:, 0] - sh[0], v[:, 1] - (sh[1] + sign * 0.015))
+        cand = torch.nonzero((d < 0.025) & (v[:, 2] > sh[2])).flatten()
+        out[side + "_acromion"] = int(cand[v[cand, 2].argmax()])
+        axis = _normalize(el - sh)
+        lateral = torch.stack([torch.zeros_like(axis[0]), axis[2], -axis[1]])
+        lateral = lateral * torch.sign(lateral[1]) * sign
+        t = (v - el) @ axis
+        cand = torch.nonzero((t.abs() < 0.01) & ((v - el).norm(dim=-1) < 0.08)).flatten()
+        out[side + "_radiale"] = int(cand[((v[cand] - el) @ lateral).argmax()])
+    return out
+
+
+@dataclass
+class BuiltModels:
+    """Arrays of a batch of built models (numpy, torchmocap rest frame).
+
+    Fields are (M, ...) per model or shared; see :func:`build_models`.
+    """
+
+    vertices_q: np.ndarray  # (M, V, 3) int16, multiples of VERTEX_QUANTUM
+    joints: np.ndarray  # (M, J, 3) float64
+    rest_frames: np.ndarray  # (M, S, 4, 4) float64
+    stature: np.ndarray  # (M,) float64, from the quantised vertices
+    volume: np.ndarray  # (M,) float64, from the quantised vertices
+    phenotype: np.ndarray  # (M, 6) float64 in PHENOTYPE_NAMES order
+    faces: np.ndarray = field(repr=False)  # (F, 3) int32
+    labels: np.ndarray = field(repr=False)  # (V,) int8
+    skin_weights: np.ndarray = field(repr=False)  # (V, S) float16
+
+
+def build_models(model, phenotypes: Sequence[dict[str, float]], batch_size: int = 16) -> BuiltModels:
+    """Build models for ``phenotypes`` with anny's batched rest model.
+
+    Args:
+        model: ``anny.Anny`` from :func:`load_anny`.
+        phenotypes: M phenotype dicts (keys of :data:`PHENOTYPE_NAMES`; missing ones are 0.5).
+        batch_size: phenotypes per anny call (bounds memory; anny's rest model is ~10 ms per model).
+    """
+    bone = {b: i for i, b in enumerate(model.bone_labels)}
+    joint_idx = [bone[JOINT_BONE[j]] for j in names.JOINTS]
+    lm_idx = {k: bone[b] for k, b in _LANDMARK_BONE.items()}
+    faces = model.faces.long()
+    weights = segment_skin_weights(model)
+    labels = weights.argmax(1)
+    P = _phenotype_tensor(model, phenotypes)
+    out = {k: [] for k in ("vq", "joints", "frames", "stature", "volume")}
+    with torch.no_grad():
+        for start in range(0, len(P), batch_size):
+            verts, heads = anny_rest(model, P[start:start + batch_size])
+            hip_mid = 0.5 * (heads[:, bone["upperleg01.L"]] + heads[:, bone["upperleg01.R"]])
+            verts, heads = anny_to_world(verts, heads, hip_mid)
+            vq = torch.round(verts / VERTEX_QUANTUM)
+            if float(vq.abs().max()) > 32767:
+                raise RuntimeError("vertex out of the int16 quantisation range")
+            vstored = vq * VERTEX_QUANTUM
+            joints = heads[:, joint_idx]
+            lms = {k: heads[:, i] for k, i in lm_idx.items()}
+            out["vq"].append(vq.to(torch.int16))
+            out["joints"].append(joints)
+            out["frames"].append(anatomical_frames(joints, lms))
+            out["stature"].append(stature(vstored))
+            out["volume"].append(mesh_volume(vstored, faces))
+    cat = {k: torch.cat(v).numpy() for k, v in out.items()}
+    return BuiltModels(
+        vertices_q=cat["vq"], joints=cat["joints"], rest_frames=cat["frames"],
+        stature=cat["stature"].astype(np.float64), volume=cat["volume"].astype(np.float64),
+        phenotype=np.array([[float(p.get(k, 0.5)) for k in PHENOTYPE_NAMES] for p in phenotypes]),
+        faces=faces.numpy().astype(np.int32), labels=labels.numpy().astype(np.int8),
+        skin_weights=weights.numpy().astype(np.float16),
+    )
+
+
+def build_repository(
+    path: str | Path,
+    phenotypes: Optional[Sequence[dict[str, float]]] = None,
+    cache_dir: Optional[str | Path] = None,
+    batch_size: int = 16,
+    check_watertight: bool = True,
+) -> dict[str, float]:
+    """Build the repository and write it as a compressed ``.npz``.
+
+    Args:
+        path: output file (``torchmocap/data/repository.npz``).
+        phenotypes: defaults to :func:`default_phenotypes`.
+        cache_dir: anny's cache directory (see :func:`load_anny`).
+        batch_size: phenotypes per anny call.
+        check_watertight: verify with trimesh that the first mesh is watertight (the volume
+            is then well defined).
+
+    Returns:
+        timings and sizes: ``load_s``, ``build_s``, ``models``, ``bytes``.
+    """
+    phenotypes = list(phenotypes or default_phenotypes())
+    t0 = time.perf_counter()
+    model = load_anny(cache_dir)
+    t1 = time.perf_counter()
+    built = build_models(model, phenotypes, batch_size=batch_size)
+    if check_watertight:
+        import trimesh
+
+        mesh = trimesh.Trimesh(built.vertices_q[0] * VERTEX_QUANTUM, built.faces, process=False)
+        if not (mesh.is_watertight and mesh.is_winding_consistent):
+            raise RuntimeError("anny mesh is not watertight: the volume would be ill-defined")
+    # Landmarks on the man of middle height and average build (the topology is shared).
+    ref = int(np.argmin(np.abs(built.phenotype - REFERENCE_PHENOTYPE).sum(1)))
+    lms = surface_landmarks(torch.from_numpy(built.vertices_q[ref] * VERTEX_QUANTUM),
+                            torch.from_numpy(built.joints[ref]))
+    t2 = time.perf_counter()
+    import anny
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        path,
+        format_version=np.int32(1),
+        vertices_q=built.vertices_q,
+        vertex_quantum=np.float64(VERTEX_QUANTUM),
+        faces=built.faces,
+        labels=built.labels,
+        skin_weights=built.skin_weights,
+        joints=built.joints,
+        rest_frames=built.rest_frames,
+        stature=built.stature,
+        volume=built.volume,
+        phenotype=built.phenotype,
+        phenotype_names=np.array(PHENOTYPE_NAMES),
+        landmark_names=np.array(list(lms)),
+        landmark_vertices=np.array(list(lms.values()), dtype=np.int64),
+        segment_names=np.array(names.SEGMENTS),
+        joint_names=np.array(names.JOINTS),
+        source=np.array(f"anny {anny.__version__}, topology {ANNY_TOPOLOGY}"),
+    )
+    return dict(load_s=t1 - t0, build_s=t2 - t1, models=len(phenotypes),
+                bytes=path.stat().st_size)
+
+
+def model_from_phenotype(
+    model, phenotype: dict[str, float], name: str = "fit", dtype: torch.dtype = torch.float32
+) -> ArticulatedModel:
+    """One :class:`ArticulatedModel` straight from anny (no quantisation)."""
+    built = build_models(model, [phenotype], batch_size=1)
+    v = torch.from_numpy(built.vertices_q[0].astype(np.float64) * VERTEX_QUANTUM)
+    return ArticulatedModel(
+        vertices=v.to(dtype), faces=torch.from_numpy(built.faces.astype(np.int64)),
+        labels=torch.from_numpy(built.labels.astype(np.int64)),
+        skin_weights=torch.from_numpy(built.skin_weights.astype(np.float32)).to(dtype),
+        joints=torch.from_numpy(built.joints[0]).to(dtype),
+        rest_frames=torch.from_numpy(built.rest_frames[0]).to(dtype),
+        stature=float(built.stature[0]), volume=float(built.volume[0]),
+        sex="female" if phenotype.get("gender", 0.5) > 0.5 else "male",
+        phenotype=dict(phenotype), name=name,
+    )
+
+
+def fit_phenotype(
+    target_stature: float,
+    target_volume: float,
+    sex: str = "male",
+    model=None,
+    steps: int = 60,
+    fixed: Optional[dict[str, float]] = None,
+) -> tuple[dict[str, float], ArticulatedModel]:
+    """Continuous fit of anny's ``height`` and ``weight`` to a stature and a volume (needs anny).
+
+    Gradient descent (Adam, float64) on ``((s − s*)/s*)² + ((v − v*)/v*)²`` where ``s`` is the mesh
+    height and ``v`` its divergence-theorem volume; ``gender`` from ``sex``, ``age`` =
+    :data:`ADULT_AGE`, ``muscle`` and ``proportions`` 0.5 unless given in ``fixed``. Parameters are
+    kept in [0, 1] through a sigmoid.
+
+    Returns:
+        the fitted phenotype dict and its :class:`ArticulatedModel`.
+    """
+    if sex not in ("male", "female"):
+        raise ValueError(f"fit_phenotype: sex must be 'male' or 'female', got {sex!r}")
+    model = model if model is not None else load_anny()
+    base = dict(gender=0.0 if sex == "male" else 1.0, age=ADULT_AGE, muscle=0.5, weight=0.5,
+                height=0.5, proportions=0.5)
+    base.update(fixed or {})
+    labels = list(model.phenotype_labels)
+    faces = model.faces.long()
+    free = torch.zeros(2, dtype=model.dtype, requires_grad=True)  # logits of height, weight
+    opt = torch.optim.Adam([free], lr=0.1)
+    for _ in range(steps):
+        values = dict(base)
+        values["height"], values["weight"] = torch.sigmoid(free[0]), torch.sigmoid(free[1])
+        P = torch.stack([torch.as_tensor(values[k], dtype=model.dtype) for k in labels])[None]
+        verts, _ = anny_rest(model, P)
+        s = stature(verts)[0]
+        v = mesh_volume(verts, faces)[0]
+        loss = ((s - target_stature) / target_stature) ** 2 + ((v - target_volume) / target_volume) ** 2
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    fitted = dict(base)
+    fitted["height"] = float(torch.sigmoid(free[0].detach()))
+    fitted["weight"] = float(torch.sigmoid(free[1].detach()))
+    return fitted, model_from_phenotype(model, fitted, name="fit")
+
+
+# --- Comparison with the population (the paper's Figure 2) ------------------------------------
+
+def read_ansur(folder: str | Path, columns: Sequence[str] = ("stature", "acromionradialelength")
+               ) -> dict[str, dict[str, np.ndarray]]:
+    """ANSUR II public tables (``ansur2_{male,female}_public.csv``, latin-1) -> sex -> column -> mm.
+
+    Raises:
+        FileNotFoundError: naming the missing file. KeyError: naming a missing column.
+    """
+    import csv
+
+    out = {}
+    for sex in ("male", "female"):
+        path = Path(folder) / f"ansur2_{sex}_public.csv"
+        with open(path, encoding="latin-1", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        cols = {}
+        for c in columns:
+            if rows and c not in rows[0]:
+                raise KeyError(f"{path}: no column {c!r}")
+            cols[c] = np.array([float(r[c]) for r in rows])
+        out[sex] = cols
+    return out
+
+
+def trend_vs_population(stature_m: np.ndarray, length_m: np.ndarray, pop_stature_mm: np.ndarray,
+                        pop_length_mm: np.ndarray, n: int = 50) -> dict[str, np.ndarray | float]:
+    """The repository's linear trend against the population's regression, in residual SDs.
+
+    Fits ``length = a·stature + b`` to the repository (metres) and to the population (mm), and
+    evaluates both on ``n`` statures spanning the repository.
+
+    Returns:
+        ``stature_mm`` (n,), ``repo_mm`` (n,), ``pop_mm`` (n,), ``z`` (n,) = (repo − pop) /
+        residual SD of the population regression, ``resid_sd_mm``, ``repo_slope``, ``pop_slope``.
+    """
+    s = np.asarray(stature_m) * 1000.0
+    q = np.polyfit(s, np.asarray(length_m) * 1000.0, 1)
+    p = np.polyfit(pop_stature_mm, pop_length_mm, 1)
+    resid_sd = float(np.std(pop_length_mm - np.polyval(p, pop_stature_mm), ddof=2))
+    grid = np.linspace(s.min(), s.max(), n)
+    repo, pop = np.polyval(q, grid), np.polyval(p, grid)
+    return dict(stature_mm=grid, repo_mm=repo, pop_mm=pop, z=(repo - pop) / resid_sd,
+                resid_sd_mm=resid_sd, repo_slope=float(q[0]), pop_slope=float(p[0]))
+
+
+def plot_figure2(repo, ansur_folder: str | Path, out: str | Path) -> dict[str, dict]:
+    """Figure 2: upper-arm length against stature, repository over ANSUR II (PNG at ``out``).
+
+    Plots, per sex, ANSUR II acromion–radiale length (points, with the regression ±2 residual
+    SD), the repository's like-for-like surface acromion–radiale (mesh landmarks, left side) and
+    its shoulder->elbow joint-centre distance (which is *not* the same quantity).
+
+    Returns:
+        sex -> {"surface": trend_vs_population(...), "joint": trend_vs_population(...)}.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pop = read_ansur(ansur_folder)
+    surface = repo.landmark_distance("left_acromion", "left_radiale",
+                                     along=("left_shoulder", "left_elbow"))
+    joint = repo.joint_distance("left_shoulder", "left_elbow")
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), sharey=True)
+    result = {}
+    for ax, sex, colour in zip(axes, ("male", "female"), ("tab:blue", "tab:red")):
+        ps, pl = pop[sex]["stature"], pop[sex]["acromionradialelength"]
+        m = repo.sex == sex
+        rs = trend_vs_population(repo.stature[m], surface[m], ps, pl)
+        rj = trend_vs_population(repo.stature[m], joint[m], ps, pl)
+        result[sex] = dict(surface=rs, joint=rj)
+        ax.scatter(ps, pl, s=2, c="0.75", label=f"ANSUR II {sex} (n={len(ps)}), acromion–radiale")
+        g = np.linspace(ps.min(), ps.max(), 20)
+        pfit = np.polyfit(ps, pl, 1)
+        ax.plot(g, np.polyval(pfit, g), "k-", lw=1, label="ANSUR regression")
+        for k in (-2, 2):
+            ax.plot(g, np.polyval(pfit, g) + k * rs["resid_sd_mm"], "k--", lw=0.8,
+                    label="±2 residual SD" if k == 2 else None)
+        st = repo.stature[m] * 1000
+        ax.scatter(st, surface[m] * 1000, s=14, c=colour, marker="o",
+                   label="repository: mesh acromion–radiale, along the arm axis")
+        ax.plot(rs["stature_mm"], rs["repo_mm"], "-", c=colour, lw=1.5)
+        ax.scatter(st, joint[m] * 1000, s=14, c=colour, marker="x",
+                   label="repository: shoulder–elbow joint centres")
+        ax.plot(rj["stature_mm"], rj["repo_mm"], ":", c=colour, lw=1.5)
+        ax.set_title(f"{sex}: surface trend {rs['z'].min():+.1f}..{rs['z'].max():+.1f} SD, "
+                     f"joint {rj['z'].min():+.1f}..{rj['z'].max():+.1f} SD", fontsize=9)
+        ax.set_xlabel("stature (mm)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    axes[0].set_ylabel("upper-arm length (mm)")
+    fig.suptitle("Figure 2: upper-arm length vs stature, anny repository over ANSUR II")
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return result
