@@ -1,0 +1,360 @@
+"""Soft-joint articulated ICP: Jacobians, exact recovery, soft vs hard joints, tracking."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import roma
+import torch
+
+from torchmocap.correspondence import Correspondences
+from torchmocap.errors import ConfigError, ShapeError
+from torchmocap.icp import (
+    ICPOptions,
+    Tracker,
+    TrackerOptions,
+    apply_increment,
+    consistent_chain,
+    forward_kinematics,
+    jacobian,
+    joint_predictions,
+    normal_equations,
+    procedural_body,
+    residuals,
+    segment_centroids,
+    solve_pose,
+    transform_points,
+)
+from torchmocap.names import NUM_JOINTS, NUM_SEGMENTS, SEGMENT_INDEX
+
+F64 = torch.float64
+S = NUM_SEGMENTS
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # The solver's small kernels run faster on one thread on a shared machine.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _unit(x: torch.Tensor) -> torch.Tensor:
+    return x / x.norm(dim=-1, keepdim=True)
+
+
+def _random_pose(body, B: int, seed: int, spread: float = 0.15) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    rv = torch.randn(B, S, 3, generator=g, dtype=F64) * spread
+    root = torch.randn(B, 3, generator=g, dtype=F64) * 0.3
+    return forward_kinematics(roma.rotvec_to_rotmat(rv), root, body.joints)
+
+
+def _perturb(body, poses: torch.Tensor, seed: int, angle_deg: float = 10.0, shift: float = 0.05) -> torch.Tensor:
+    """Turn every segment by ``angle_deg`` about a random axis through its centroid and shift the
+    whole body by ``shift`` metres in a random direction."""
+    B = poses.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    ax = _unit(torch.randn(B, S, 3, generator=g, dtype=F64))
+    d = _unit(torch.randn(B, 1, 3, generator=g, dtype=F64)).expand(B, S, 3)
+    cen = segment_centroids(body.points, body.labels)
+    c = torch.einsum("bsij,sj->bsi", poses[..., :3, :3], cen) + poses[..., :3, 3]
+    return apply_increment(poses, torch.cat([ax * math.radians(angle_deg), d * shift], -1), c)
+
+
+def _walking(T: int, yaw: float = 0.5):
+    """Local rotations (T, S, 3, 3) and root translations (T, 3) of a walking-like motion."""
+    t = torch.arange(T, dtype=F64) / 30.0
+    ph = 2 * math.pi * t
+    rv = torch.zeros(T, S, 3, dtype=F64)
+    hip = math.radians(25) * torch.sin(ph)
+    si = SEGMENT_INDEX
+    rv[:, si["left_thigh"], 1] = -hip
+    rv[:, si["right_thigh"], 1] = hip
+    rv[:, si["left_shank"], 1] = math.radians(15) * (1 + torch.sin(ph - 1.0))
+    rv[:, si["right_shank"], 1] = math.radians(15) * (1 + torch.sin(ph + math.pi - 1.0))
+    rv[:, si["left_upper_arm"], 1] = 0.8 * hip
+    rv[:, si["right_upper_arm"], 1] = -0.8 * hip
+    rv[:, si["left_forearm"], 1] = -math.radians(15)
+    rv[:, si["right_forearm"], 1] = -math.radians(15)
+    rv[:, si["trunk"], 2] = -math.radians(5) * torch.sin(ph)
+    R = roma.rotvec_to_rotmat(rv)
+    Rz = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, yaw], dtype=F64))
+    R[:, 0] = Rz @ R[:, 0]
+    root = torch.stack([1.2 * t, 0.3 + 0 * t, 0.02 * torch.cos(2 * ph)], -1) @ Rz.T
+    return R, root
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def test_forward_kinematics_joints_agree():
+    body = procedural_body(600)
+    poses = _random_pose(body, 3, seed=0, spread=0.5)
+    a_p, a_c = joint_predictions(poses, body.joints)
+    torch.testing.assert_close(a_p, a_c, atol=1e-12, rtol=0)
+
+
+def test_analytic_jacobian_matches_jacrev():
+    body = procedural_body(400, seed=3)
+    B, M = 2, body.points.shape[0]
+    g = torch.Generator().manual_seed(0)
+    poses = _random_pose(body, B, seed=1, spread=0.4)
+    # Break the joints so the joint residuals are non-zero.
+    poses = apply_increment(poses, 0.05 * torch.randn(B, S, 6, generator=g, dtype=F64), torch.zeros(B, S, 3, dtype=F64))
+    P = M + 50
+    corr = Correspondences(
+        src=torch.randint(0, M, (B, P), generator=g),
+        tgt=torch.randn(B, P, 3, generator=g, dtype=F64),
+        weight=(torch.rand(B, P, generator=g) > 0.2).to(F64),
+        dist=torch.zeros(B, P, dtype=F64),
+    )
+    jw = torch.rand(NUM_JOINTS, generator=g, dtype=F64) * 10
+    args = (body.points, body.labels, corr, body.joints, None, 2.0, jw)
+
+    def f(delta):
+        return residuals(delta, poses, *args)
+
+    d0 = torch.zeros(B, S, 6, dtype=F64)
+    Jr = torch.func.jacrev(f)(d0)  # (B, R, B, S, 6): samples are independent
+    Jr = torch.stack([Jr[b, :, b].reshape(Jr.shape[1], 6 * S) for b in range(B)])
+    Ja = jacobian(poses, *args)
+    torch.testing.assert_close(Ja, Jr, atol=1e-12, rtol=0)
+    # The block-assembled normal equations equal the dense products.
+    JtJ, Jtr, cost = normal_equations(poses, *args)
+    r = f(d0)
+    torch.testing.assert_close(JtJ, Jr.transpose(1, 2) @ Jr, atol=1e-10, rtol=1e-12)
+    torch.testing.assert_close(Jtr, (Jr.transpose(1, 2) @ r[..., None])[..., 0], atol=1e-10, rtol=1e-12)
+    torch.testing.assert_close(cost, (r**2).sum(-1), atol=1e-10, rtol=1e-12)
+
+
+def test_exact_recovery_batched_equals_loop():
+    body = procedural_body(3000)
+    B = 3
+    truth = _random_pose(body, B, seed=2)
+    hull = transform_points(truth, body.points, body.labels)
+    init = _perturb(body, truth, seed=5)
+    opt = ICPOptions(max_iterations=80, symmetric=True, xtol=1e-10)
+    sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
+    t_err = (sol.poses[..., :3, 3] - truth[..., :3, 3]).norm(dim=-1)
+    p_err = (transform_points(sol.poses, body.points, body.labels) - hull).norm(dim=-1)
+    r_err = roma.rotmat_geodesic_distance(sol.poses[..., :3, :3], truth[..., :3, :3])
+    start = roma.rotmat_geodesic_distance(init[..., :3, :3], truth[..., :3, :3])
+    print(f"start rot err {start.max():.3f} rad; final point {p_err.max():.2e} m, rot {r_err.max():.2e} rad")
+    assert sol.converged.all() and not sol.diverged.any()
+    assert p_err.max() < 1e-4 and t_err.max() < 1e-4 and r_err.max() < 1e-3
+    assert sol.rms.max() < 1e-4 and sol.joint_mismatch.max() < 1e-4
+    # The per-sample path gives the same answers.
+    for b in range(B):
+        one = solve_pose(body.points, body.labels, body.joints, hull[b:b + 1], init_poses=init[b:b + 1], options=opt)
+        torch.testing.assert_close(one.poses[0], sol.poses[b], atol=1e-9, rtol=0)
+        assert int(one.iterations[0]) == int(sol.iterations[b])
+        assert bool(one.converged[0]) == bool(sol.converged[b])
+
+
+def test_soft_joints_beat_hard_joints():
+    body = procedural_body(3000)
+    B = 2
+    truth = _random_pose(body, B, seed=4)
+    hull = transform_points(truth, body.points, body.labels)
+    g = torch.Generator().manual_seed(1)
+    # The model's joints are 2 cm off the data's.
+    wrong = body.joints + 0.02 * _unit(torch.randn(NUM_JOINTS, 3, generator=g, dtype=F64))
+    out = {}
+    for name, w in (("soft", 1.0), ("hard", 1e6)):
+        sol = solve_pose(body.points, body.labels, wrong, hull, init_poses=truth, options=ICPOptions(w_G=w, max_iterations=30))
+        rot = roma.rotmat_geodesic_distance(sol.poses[..., :3, :3], truth[..., :3, :3])
+        out[name] = (sol.rms.mean().item(), rot.mean().item(), sol.joint_mismatch.mean().item())
+    print(f"soft: rms {out['soft'][0]:.2e} m, rot err {out['soft'][1]:.2e} rad, mismatch {out['soft'][2]:.3f} m")
+    print(f"hard: rms {out['hard'][0]:.2e} m, rot err {out['hard'][1]:.2e} rad, mismatch {out['hard'][2]:.2e} m")
+    assert out["soft"][0] < 0.5 * out["hard"][0]
+    assert out["soft"][1] < 0.5 * out["hard"][1]
+    assert out["hard"][2] < 1e-4 < out["soft"][2]  # hard joints are held, soft ones give
+
+
+def _walk_data(T: int, n_hull: int = 6000):
+    truth_body = procedural_body(n_hull, seed=1)
+    R, root = _walking(T)
+    truth = forward_kinematics(R, root, truth_body.joints)
+    hull = transform_points(truth, truth_body.points, truth_body.labels)
+    centres = joint_predictions(truth, truth_body.joints)[0]
+    return hull, centres
+
+
+def test_tracking_walk_with_a_different_model():
+    T = 10
+    hull, gt = _walk_data(T)
+    # A different model: another surface sample, 2 % larger.
+    model = procedural_body(3000, seed=2, scale=1.02)
+    tracker = Tracker(model.points, model.labels, model.joints)
+    res = tracker.track(hull)
+    err = (res.joint_centers - gt).norm(dim=-1)
+    print(f"joint-centre error: mean {err.mean() * 1000:.1f} mm, max {err.max() * 1000:.1f} mm; rms {res.rms.mean() * 1000:.1f} mm")
+    assert res.valid.all() and not res.warnings
+    assert res.poses.shape == (T, S, 4, 4) and res.joint_centers.shape == (T, NUM_JOINTS, 3)
+    assert err.mean() < 0.01
+    # Post-processing makes the chain consistent: both segments meet at the joint centres.
+    a_p, a_c = joint_predictions(res.poses, model.joints)
+    assert (a_p - a_c).norm(dim=-1).max() < 1e-9 < res.joint_mismatch.max()
+    off = (a_p - res.joint_centers).norm(dim=-1)
+    print(f"chain joints vs midpoints: mean {off.mean() * 1000:.1f} mm, max {off.max() * 1000:.1f} mm")
+    assert off.mean() < 0.005
+
+
+def test_hard_joint_mode_holds_joints():
+    T = 4
+    hull, _ = _walk_data(T, n_hull=3000)
+    model = procedural_body(1500, seed=2)
+    res = Tracker(model.points, model.labels, model.joints, options=TrackerOptions(hard_joints=True)).track(hull)
+    assert res.valid.all()
+    assert res.joint_mismatch.max() < 1e-3
+
+
+def test_empty_and_sparse_frames_keep_previous_pose():
+    T = 6
+    hull, _ = _walk_data(T, n_hull=3000)
+    lengths = torch.full((T,), hull.shape[1], dtype=torch.long)
+    lengths[2] = 0  # empty hull
+    lengths[4] = 10  # too few points
+    hull = hull.clone()
+    hull[3, :200] = float("nan")  # some broken points are ignored
+    model = procedural_body(1500, seed=2)
+    res = Tracker(model.points, model.labels, model.joints, options=TrackerOptions(min_points=50)).track(hull, lengths)
+    assert res.valid.tolist() == [True, True, False, True, False, True]
+    assert torch.equal(res.soft_poses[2], res.soft_poses[1])
+    assert torch.equal(res.soft_poses[4], res.soft_poses[3])
+    for x in (res.poses, res.soft_poses, res.joint_centers, res.joint_mismatch):
+        assert torch.isfinite(x).all()
+    assert not torch.isnan(res.rms).any()
+    assert any("frame 2" in w for w in res.warnings) and any("frame 4" in w for w in res.warnings)
+
+
+def test_first_frame_empty_and_no_points_at_all():
+    model = procedural_body(600)
+    hull = torch.zeros(2, 5, 3, dtype=F64)
+    res = Tracker(model.points, model.labels, model.joints).track(hull, torch.zeros(2, dtype=torch.long))
+    assert not res.valid.any() and torch.isfinite(res.poses).all()
+    sol = solve_pose(model.points, model.labels, model.joints, hull, torch.zeros(2, dtype=torch.long))
+    assert torch.isfinite(sol.poses).all() and (sol.num_pairs == 0).all()
+    assert not torch.isnan(sol.rms).any()
+
+
+def test_broken_sample_does_not_disturb_the_batch():
+    body = procedural_body(1500)
+    truth = _random_pose(body, 3, seed=9)
+    hull = transform_points(truth, body.points, body.labels).clone()
+    init = _perturb(body, truth, seed=2, angle_deg=3, shift=0.01)
+    hull[1] = float("nan")  # a broken frame: no usable point
+    sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init)
+    for x in (sol.poses, sol.joint_mismatch, sol.cost):
+        assert torch.isfinite(x).all()
+    assert int(sol.num_pairs[1]) == 0 and math.isinf(sol.rms[1].item())
+    # With no pairs only the joint term acts: it can only bring the segments together.
+    a_p, a_c = joint_predictions(init[1:2], body.joints)
+    assert sol.joint_mismatch[1].sum() <= (a_p - a_c).norm(dim=-1).sum()
+    for b in (0, 2):
+        one = solve_pose(body.points, body.labels, body.joints, hull[b:b + 1], init_poses=init[b:b + 1])
+        torch.testing.assert_close(one.poses[0], sol.poses[b], atol=1e-9, rtol=0)
+
+
+def test_yaw_hypotheses_when_standing_still():
+    body = procedural_body(3000, seed=1)
+    model = procedural_body(1500, seed=2)
+    yaw = math.radians(100)
+    R = torch.eye(3, dtype=F64).expand(1, S, 3, 3).clone()
+    R[0, 0] = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, yaw], dtype=F64))
+    truth = forward_kinematics(R, torch.tensor([[1.0, -0.5, 0.0]], dtype=F64), body.joints)
+    hull = transform_points(truth, body.points, body.labels).expand(2, -1, -1)
+    res = Tracker(model.points, model.labels, model.joints, ).track(hull)
+    assert any("hypotheses" in w for w in res.warnings)
+    # Heading of the pelvis's forward axis (+X in the rest pose).
+    fwd = res.poses[:, 0, :2, 0]
+    heading = torch.atan2(fwd[:, 1], fwd[:, 0])
+    err = torch.remainder(heading - yaw + math.pi, 2 * math.pi) - math.pi
+    assert err.abs().max() < math.radians(5)
+
+
+def test_consistent_chain_meets_midpoints():
+    body = procedural_body(1500)
+    truth = _random_pose(body, 2, seed=7)
+    g = torch.Generator().manual_seed(3)
+    soft = apply_increment(truth, 0.01 * torch.randn(2, S, 6, generator=g, dtype=F64), torch.zeros(2, S, 3, dtype=F64))
+    chain, centres = consistent_chain(soft, body.points, body.labels, body.joints)
+    a_p, a_c = joint_predictions(soft, body.joints)
+    torch.testing.assert_close(centres, 0.5 * (a_p + a_c))
+    b_p, b_c = joint_predictions(chain, body.joints)
+    torch.testing.assert_close(b_p, b_c, atol=1e-12, rtol=0)
+    # Soft poses scattered about an exact chain: the re-fitted chain's joints are nearer to it.
+    tp, _ = joint_predictions(truth, body.joints)
+    assert (b_p - tp).norm(dim=-1).mean() < (a_p - tp).norm(dim=-1).mean()
+    # An exact chain is left as it is.
+    same, _ = consistent_chain(truth, body.points, body.labels, body.joints)
+    torch.testing.assert_close(same, truth, atol=1e-10, rtol=0)
+    # Orthonormal rotations.
+    Rc = chain[..., :3, :3]
+    torch.testing.assert_close(Rc @ Rc.transpose(-1, -2), torch.eye(3, dtype=F64).expand_as(Rc), atol=1e-10, rtol=0)
+
+
+def test_backends_give_the_same_solution():
+    body = procedural_body(1500)
+    truth = _random_pose(body, 1, seed=8)
+    hull = transform_points(truth, procedural_body(3000, seed=4).points, procedural_body(3000, seed=4).labels)
+    init = _perturb(body, truth, seed=1, angle_deg=3, shift=0.01)
+    sols = {
+        nn: solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=ICPOptions(nn=nn, voxel_size=0.01))
+        for nn in ("kdtree", "brute", "voxel")
+    }
+    torch.testing.assert_close(sols["brute"].poses, sols["kdtree"].poses, atol=1e-9, rtol=0)
+    # The voxel grid's neighbours are approximate (see torchmocap.correspondence): close fits.
+    jv = joint_predictions(sols["voxel"].poses, body.joints)[0]
+    jk = joint_predictions(sols["kdtree"].poses, body.joints)[0]
+    print(f"voxel vs kdtree: joints {(jv - jk).norm(dim=-1).mean() * 1000:.2f} mm, rms {sols['voxel'].rms.item():.4f} vs {sols['kdtree'].rms.item():.4f}")
+    assert (jv - jk).norm(dim=-1).mean() < 0.003
+    assert abs(sols["voxel"].rms.item() - sols["kdtree"].rms.item()) < 0.1 * sols["kdtree"].rms.item()
+
+
+@pytest.mark.parametrize("nn", ["kdtree", "brute"])
+def test_neighbour_cache_changes_nothing(nn):
+    body = procedural_body(1000)
+    subject = procedural_body(3000, seed=4)
+    truth = _random_pose(body, 2, seed=3)
+    hull = transform_points(truth, subject.points, subject.labels)
+    init = _perturb(body, truth, seed=6, angle_deg=5, shift=0.02)
+    sols = [
+        solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=ICPOptions(nn=nn, cache_nn=c, max_iterations=12))
+        for c in (True, False)
+    ]
+    torch.testing.assert_close(sols[0].poses, sols[1].poses, atol=1e-12, rtol=0)
+    assert torch.equal(sols[0].iterations, sols[1].iterations)
+
+
+def test_input_errors():
+    body = procedural_body(300)
+    hull = torch.zeros(1, 10, 3, dtype=F64)
+    with pytest.raises(ShapeError, match="labels"):
+        solve_pose(body.points, body.labels + 20, body.joints, hull)
+    with pytest.raises(ShapeError, match="hull"):
+        solve_pose(body.points, body.labels, body.joints, hull[0])
+    with pytest.raises(ShapeError, match="joints"):
+        solve_pose(body.points, body.labels, body.joints[:5], hull)
+    with pytest.raises(ConfigError, match="kdtree"):
+        solve_pose(body.points, body.labels, body.joints, hull, options=ICPOptions(nn="octree"))
+    with pytest.raises(ValueError, match="init_poses"):
+        solve_pose(body.points, body.labels, body.joints, hull, init_poses=torch.full((1, S, 4, 4), float("nan"), dtype=F64))
+    with pytest.raises(ConfigError, match="init"):
+        TrackerOptions(init="magic")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")
+def test_cuda_matches_cpu():
+    body = procedural_body(2000)
+    truth = _random_pose(body, 4, seed=2)
+    hull = transform_points(truth, body.points, body.labels)
+    init = _perturb(body, truth, seed=5, angle_deg=5, shift=0.02)
+    opt = ICPOptions(nn="brute", max_iterations=40, symmetric=True)
+    cpu = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
+    dev = torch.device("cuda")
+    gpu = solve_pose(body.points.to(dev), body.labels.to(dev), body.joints.to(dev), hull.to(dev), init_poses=init.to(dev), options=opt)
+    assert gpu.poses.device.type == "cuda"
+    torch.testing.assert_close(gpu.poses.cpu(), cpu.poses, atol=1e-6, rtol=0)
