@@ -49,6 +49,9 @@ class HullConfig:
     """Use the coarse-to-fine carve (identical result to the dense carve, faster)."""
     max_surface_points: int = 15000
     """Hull surface points passed to the tracker per frame (evenly thinned beyond this)."""
+    surface_offset: float = 0.0
+    """Surface points are boundary-voxel centres moved outward along their normals by this fraction
+    of the voxel size (a boundary voxel's centre lies on average half a voxel inside the surface)."""
     coarse_voxel_size: float = 0.05
     """Voxel size of the coarse first pass that finds the carving volume when ``bounds`` is None."""
     coarse_frames: int = 5
@@ -67,6 +70,9 @@ class BodyConfig:
     """Restrict selection to 'female' or 'male'."""
     num_points: int = 3000
     """Model surface points used by the ICP."""
+    min_skin_weight: float = 0.8
+    """ICP model points come only from faces whose vertices all weigh at least this on their own
+    segment (0 = the whole surface); skin that blends between segments is left to the soft joints."""
     hull_volume_factor: float = 1.0
     """The hull's volume is divided by this before matching it to model volumes (a visual hull
     over-estimates the body, more with fewer cameras and coarser voxels)."""
@@ -78,7 +84,7 @@ class ICPConfig:
     """Gauss-Newton iterations per frame (fresh correspondences each)."""
     w_point: float = 1.0
     """Weight w_H of the point term."""
-    w_joint: float = 10.0
+    w_joint: float = 100.0
     """Global weight w_G of the soft-joint term."""
     joint_weights: dict[str, float] = field(default_factory=dict)
     """Per-joint multipliers of w_G, by joint name."""
@@ -88,10 +94,12 @@ class ICPConfig:
     """Nearest-neighbour backend: kdtree | voxel | brute."""
     max_distance: float = 0.10
     """Correspondences farther than this (m) are rejected."""
-    symmetric: bool = True
-    """Also use hull -> model correspondences."""
-    max_normal_angle_deg: Optional[float] = None
-    """Reject pairs whose normals differ by more than this (degrees); None: off."""
+    symmetric: bool = False
+    """Also use hull -> model correspondences (pulls the model into the hull's phantom volume)."""
+    max_normal_angle_deg: Optional[float] = 45.0
+    """Reject pairs whose normals differ by more than this (degrees); None: off. Model points on
+    the inner side of an arm lie inside the hull's phantom volume next to the trunk: their nearest
+    hull point faces the other way, and this test drops them."""
     init: str = "centroid"
     """First frame: centroid (heading from the centre-of-volume trajectory, hypotheses when the
     subject does not travel) or hypotheses (always try ``heading_hypotheses`` yaws)."""
@@ -99,6 +107,11 @@ class ICPConfig:
     """Yaw hypotheses solved as one batch on the first frame."""
     first_frame_iterations: int = 40
     """ICP iterations on the first frame."""
+    first_frame_coarse_iterations: int = 20
+    """Iterations of a coarse first-frame stage (nearly hard joints, symmetric matching, 0.3 m gate)
+    before the regular first-frame solve; 0 turns it off."""
+    first_frame_symmetric: bool = False
+    """Use hull -> model pairs as well in the regular first-frame solve."""
     constant_velocity: bool = True
     """Predict each frame from the two before it."""
     damping: float = 1e-3

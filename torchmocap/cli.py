@@ -1,0 +1,128 @@
+"""The ``torchmocap`` command line.
+
+Every sub-command turns a :class:`~torchmocap.errors.TorchmocapError` (bad input) into one line on
+stderr and a non-zero exit code, without a traceback. Anything else is a bug and keeps its
+traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, Sequence
+
+from .errors import TorchmocapError
+
+
+def _cmd_demo(a: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    return run_demo(out=a.out, overwrite=True, device=a.device, frames=a.frames, cameras=a.cameras)
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    from .pipeline import cli_run
+
+    return cli_run(config=a.config, captures=a.capture, out=a.out, overrides=a.overrides,
+                   overwrite=a.overwrite, device=a.device)
+
+
+def _cmd_synth(a: argparse.Namespace) -> int:
+    from .synth import cli_synth
+
+    cli_synth(a)
+    return 0
+
+
+def _cmd_evaluate(a: argparse.Namespace) -> int:
+    from .evaluate import cli_evaluate
+
+    return cli_evaluate(run=a.run, truth=a.truth, out=a.out)
+
+
+def _cmd_calib_convert(a: argparse.Namespace) -> int:
+    from .calibration import cli_calib_convert
+
+    return cli_calib_convert(a.input, a.output)
+
+
+def _cmd_calib_show(a: argparse.Namespace) -> int:
+    from .calibration import cli_calib_show
+
+    return cli_calib_show(a.input)
+
+
+def _cmd_angles(a: argparse.Namespace) -> int:
+    from .kinematics import cli_angles
+
+    return cli_angles(a.c3d, a.out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="torchmocap",
+        description="Markerless motion capture: visual hulls and soft-joint articulated ICP.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="run the whole pipeline on a built-in synthetic example")
+    d.add_argument("--out", default="runs/demo", help="run folder to write (default: runs/demo)")
+    d.add_argument("--device", default="cpu", help="cpu or cuda")
+    d.add_argument("--frames", type=int, default=None, help="number of frames (default: built-in)")
+    d.add_argument("--cameras", type=int, default=None, help="number of cameras (default: built-in)")
+    d.set_defaults(func=_cmd_demo)
+
+    r = sub.add_parser("run", help="track a capture folder and write a run folder")
+    r.add_argument("config", nargs="?", default=None, help="config YAML (default: built-in defaults)")
+    r.add_argument("--capture", required=True, action="append",
+                   help="capture folder; repeat to process several captures with one loaded model")
+    r.add_argument("--out", required=True, help="run folder (one sub-folder per capture when several)")
+    r.add_argument("--device", default=None, help="cpu or cuda (overrides the config's device)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
+    r.add_argument("overrides", nargs="*", default=[], help="dotted config overrides, key=value")
+    r.set_defaults(func=_cmd_run)
+
+    s = sub.add_parser("synth", help="write a synthetic capture folder with ground truth")
+    from .synth import add_synth_arguments
+
+    add_synth_arguments(s)
+    s.set_defaults(func=_cmd_synth)
+
+    e = sub.add_parser("evaluate", help="compare a run with a ground-truth joint-centre CSV")
+    e.add_argument("--run", required=True)
+    e.add_argument("--truth", required=True)
+    e.add_argument("--out", default=None, help="folder for the evaluation report (default: RUN/evaluation)")
+    e.set_defaults(func=_cmd_evaluate)
+
+    c = sub.add_parser("calib", help="calibration tools")
+    csub = c.add_subparsers(dest="calib_command", required=True)
+    cc = csub.add_parser("convert", help="convert a calibration between formats (by file extension)")
+    cc.add_argument("input")
+    cc.add_argument("output")
+    cc.set_defaults(func=_cmd_calib_convert)
+    cs = csub.add_parser("show", help="print one row per camera with validity warnings")
+    cs.add_argument("input")
+    cs.set_defaults(func=_cmd_calib_show)
+
+    an = sub.add_parser("angles", help="joint angles from a C3D holding Plug-in Gait segment frames")
+    an.add_argument("c3d")
+    an.add_argument("--out", required=True, help="angles CSV to write")
+    an.set_defaults(func=_cmd_angles)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return int(func(args) or 0)
+    except TorchmocapError as e:
+        print(f"torchmocap {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,15 @@
+# Configuration of `torchmocap demo` (shipped inside the package).
+device: cpu
+batch_size: 8
+silhouettes:
+  method: plate
+hull:
+  voxel_size: 0.01
+body:
+  num_points: 3000
+icp:
+  iterations: 15
+  backend: kdtree
+output:
+  overlays: true
+  overlay_frames: 2

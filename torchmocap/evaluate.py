@@ -1,0 +1,193 @@
+"""Accuracy of a run against ground truth (synthetic captures, or any reference in the same CSV form).
+
+Truth files:
+    ``ground_truth.csv`` (``frame,time,joint,x,y,z`` metres) and, when present beside it,
+    ``ground_truth_angles.csv`` or ``truth/angles.csv`` (``frame,time,joint,flexion,adduction,
+    rotation`` degrees; :func:`torchmocap.synth.synthesize` writes the latter).
+
+Metrics (frames where both run and truth are finite):
+    - per-joint mean and RMS 3D joint-centre error (mm), and their mean over joints;
+    - knee flexion and ab/adduction error as mean ± SD of the absolute per-frame error (degrees),
+      pooled over both knees, the way the seed paper reports them;
+    - per joint and angle: bias, range-of-motion error and the coefficient of multiple correlation
+      (CMC, Kadaba et al. 1989, between the two curves).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from . import names
+from .errors import TorchmocapError
+
+ANGLE_NAMES = ("flexion", "adduction", "rotation")
+
+
+def read_truth(path: str | Path) -> dict[str, Any]:
+    """Read ``ground_truth.csv`` (+ ``ground_truth_angles.csv`` if beside it)."""
+    from .io.csv import read_angles_csv, read_joint_centers_csv
+
+    path = Path(path)
+    if not path.is_file():
+        raise TorchmocapError(f"truth file not found: {path}")
+    jc, times, jn = read_joint_centers_csv(path)
+    order = [jn.index(j) for j in names.JOINTS if j in jn]
+    out: dict[str, Any] = {"joints": jc[:, order], "joint_names": [jn[i] for i in order], "times": times,
+                           "frames": np.arange(len(times))}
+    candidates = [path.with_name(path.stem + "_angles.csv"), path.parent / "truth" / "angles.csv"]
+    ap = next((p for p in candidates if p.is_file()), None)
+    if ap is not None:
+        a, _, an = read_angles_csv(ap)
+        out["angles"] = {n: a[:, k] for k, n in enumerate(an)}
+    return out
+
+
+def cmc(a: np.ndarray, b: np.ndarray) -> float:
+    """Coefficient of multiple correlation of two curves (T,) (Kadaba 1989, between-protocol form)."""
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3:
+        return float("nan")
+    Y = np.stack([a[ok], b[ok]])  # (G=2, F)
+    G, F = Y.shape
+    ybar_f = Y.mean(0)
+    ybar = Y.mean()
+    num = ((Y - ybar_f) ** 2).sum() / (F * (G - 1))
+    den = ((Y - ybar) ** 2).sum() / (G * F - 1)
+    if den <= 0:
+        return float("nan")
+    r = 1 - num / den
+    return float(np.sqrt(r)) if r >= 0 else float("nan")
+
+
+def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray], truth: Mapping[str, Any],
+                    frames: np.ndarray | None = None) -> dict[str, Any]:
+    """Compare a run's arrays with truth.
+
+    Args:
+        joint_centers: (T, J, 3) metres, NaN on untracked frames, in ``names.JOINTS`` order.
+        angles: joint -> (T, 3) degrees.
+        truth: from :func:`read_truth`.
+        frames: (T,) capture frame index of each run frame (indexes the truth rows).
+
+    Returns:
+        a JSON-able dict: ``per_joint`` (mean/RMS mm), ``mean_joint_error_mm``,
+        ``knee_flexion_error_deg``/``knee_adduction_error_deg`` (mean, sd), ``angles`` per joint
+        and component (bias, mae, rom error, cmc) and a Markdown-ready ``table``.
+    """
+    T = joint_centers.shape[0]
+    frames = np.arange(T) if frames is None else np.asarray(frames)
+    tj = truth["joints"]
+    if frames.max() >= tj.shape[0]:
+        raise TorchmocapError(f"truth has {tj.shape[0]} frames but the run uses frame {int(frames.max())}")
+    tj = tj[frames]
+    idx = [names.JOINTS.index(j) for j in truth["joint_names"]]
+    err = np.linalg.norm(joint_centers[:, idx] - tj, axis=-1) * 1000  # (T, J) mm
+    per_joint = {}
+    for k, j in enumerate(truth["joint_names"]):
+        e = err[:, k][np.isfinite(err[:, k])]
+        per_joint[j] = {"mean_mm": float(e.mean()) if len(e) else float("nan"),
+                        "rms_mm": float(np.sqrt((e ** 2).mean())) if len(e) else float("nan"),
+                        "max_mm": float(e.max()) if len(e) else float("nan")}
+    fin = err[np.isfinite(err)]
+    out: dict[str, Any] = {"per_joint": per_joint, "mean_joint_error_mm": float(fin.mean()) if len(fin) else float("nan"),
+                           "frames_evaluated": int(np.isfinite(err).all(1).sum())}
+    table = [{"joint": j, "mean (mm)": v["mean_mm"], "RMS (mm)": v["rms_mm"], "max (mm)": v["max_mm"]}
+             for j, v in per_joint.items()]
+    ta = truth.get("angles")
+    if ta:
+        per_angle: dict[str, Any] = {}
+        knee = {0: [], 1: []}
+        for j, a in angles.items():
+            if j not in ta:
+                continue
+            b = ta[j][frames]
+            per_angle[j] = {}
+            for k, comp in enumerate(ANGLE_NAMES):
+                d = a[:, k] - b[:, k]
+                ok = np.isfinite(d)
+                if not ok.any():
+                    continue
+                rom_a = np.nanmax(a[ok, k]) - np.nanmin(a[ok, k])
+                rom_b = np.nanmax(b[ok, k]) - np.nanmin(b[ok, k])
+                per_angle[j][comp] = {"bias_deg": float(d[ok].mean()), "mae_deg": float(np.abs(d[ok]).mean()),
+                                      "sd_abs_deg": float(np.abs(d[ok]).std()),
+                                      "rom_error_deg": float(rom_a - rom_b), "cmc": cmc(a[:, k], b[:, k])}
+                if j.endswith("knee") and k in knee:
+                    knee[k].append(np.abs(d[ok]))
+        out["angles"] = per_angle
+        for k, key in ((0, "knee_flexion_error_deg"), (1, "knee_adduction_error_deg")):
+            if knee[k]:
+                e = np.concatenate(knee[k])
+                out[key] = {"mean": float(e.mean()), "sd": float(e.std())}
+        for j, comps in per_angle.items():
+            for comp, v in comps.items():
+                table.append({"joint": f"{j} {comp}", "mean (mm)": float("nan"), "RMS (mm)": float("nan"),
+                              "max (mm)": float("nan"), "MAE (deg)": v["mae_deg"], "CMC": v["cmc"]})
+    out["table"] = table
+    return out
+
+
+def cli_evaluate(run: str, truth: str, out: str | None = None) -> int:
+    """``torchmocap evaluate --run RUN --truth ground_truth.csv``."""
+    from .io.csv import read_angles_csv, read_joint_centers_csv
+    from .report import markdown_table, plot_knee_angles, write_json
+
+    run_p = Path(run)
+    if not (run_p / "joint_centers.csv").is_file():
+        raise TorchmocapError(f"{run_p}: not a run folder (no joint_centers.csv)")
+    jc, times, jn = read_joint_centers_csv(run_p / "joint_centers.csv")
+    order = [jn.index(j) for j in names.JOINTS]
+    jc = jc[:, order]
+    angles = {}
+    if (run_p / "angles.csv").is_file():
+        a, _, an = read_angles_csv(run_p / "angles.csv")
+        angles = {n: a[:, k] for k, n in enumerate(an)}
+    frames = None
+    poses = run_p / "segment_poses.npz"
+    if poses.is_file():
+        with np.load(poses) as z:
+            frames = z["frames"] if "frames" in z else None
+    tr = read_truth(truth)
+    ev = evaluate_arrays(jc, angles, tr, frames)
+    od = Path(out) if out else run_p / "evaluation"
+    od.mkdir(parents=True, exist_ok=True)
+    write_json(od / "evaluation.json", ev)
+    plot_errors(od / "joint_errors.png", ev)
+    if angles and tr.get("angles"):
+        f = np.arange(len(times)) if frames is None else frames
+        plot_knee_angles(od / "knee_flexion_vs_truth.png", times, angles, {k: v[f] for k, v in tr["angles"].items()})
+    md = ["# Evaluation", "", f"run: `{run_p}`, truth: `{truth}`", "",
+          f"mean joint-centre error: **{ev['mean_joint_error_mm']:.1f} mm** over {ev['frames_evaluated']} frames", ""]
+    for k in ("knee_flexion_error_deg", "knee_adduction_error_deg"):
+        if k in ev:
+            md.append(f"- {k.replace('_', ' ')}: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}")
+    md += ["", markdown_table(ev["table"], floatfmt="{:.2f}"), "", "![errors](joint_errors.png)", ""]
+    if (od / "knee_flexion_vs_truth.png").exists():
+        md.append("![knee](knee_flexion_vs_truth.png)")
+    (od / "evaluation.md").write_text("\n".join(md))
+    print("\n".join(md[:8]))
+    return 0
+
+
+def plot_errors(path: Path, ev: Mapping[str, Any]) -> Path:
+    """Per-joint mean (bar) and RMS (tick) joint-centre error."""
+    from .report import _plt
+
+    plt = _plt()
+    pj = ev["per_joint"]
+    js = list(pj)
+    fig, ax = plt.subplots(figsize=(9, 3.2), dpi=110)
+    x = np.arange(len(js))
+    ax.bar(x, [pj[j]["mean_mm"] for j in js], color="tab:blue", label="mean")
+    ax.plot(x, [pj[j]["rms_mm"] for j in js], "k_", ms=14, label="RMS")
+    ax.set_xticks(x, js, rotation=45, ha="right", fontsize=7)
+    ax.set_ylabel("error (mm)")
+    ax.set_title("joint-centre error against truth")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

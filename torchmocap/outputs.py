@@ -1,0 +1,269 @@
+"""The run folder: every file a run writes, its overlays and its Markdown report.
+
+Layout (see ``docs/run_folder.md``)::
+
+    joint_centers.csv   long format frame,time,joint,x,y,z (metres); gaps left empty
+    joint_centers.trc   OpenSim markers (Y up, metres)
+    angles.csv          frame,time,joint,flexion,adduction,rotation (degrees)
+    angles.mot          OpenSim motion file of the same angles
+    segment_poses.npz   poses (T, 15, 4, 4), valid (T,), times (T,), segment names
+    report.json         per-frame residuals, joint mismatches, IoU per camera, warnings, timings
+    report.md           the report with PNG plots (plots/)
+    overlays/           the tracked model over camera frames
+    config.yaml         the resolved configuration (reproduces the run)
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import names
+from .config import save_config
+from .errors import TorchmocapError
+from .report import markdown_table, plot_joint_trajectories, plot_knee_angles, plot_series, write_json
+
+RUN_MARKERS = ("report.json", "joint_centers.csv", "segment_poses.npz", "config.yaml")
+
+#: Colours (BGR for OpenCV drawing) of the subject's left and right side in overlays.
+LEFT_BGR = (60, 60, 230)
+RIGHT_BGR = (60, 200, 60)
+CENTRE_BGR = (230, 160, 40)
+
+
+def prepare_run_folder(out: str | Path, overwrite: bool) -> Path:
+    """Create ``out``; refuse a folder that already holds a run unless ``overwrite``."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise TorchmocapError(f"--out {out} exists and is not a folder")
+    if out.is_dir() and any((out / m).exists() for m in RUN_MARKERS):
+        if not overwrite:
+            raise TorchmocapError(f"{out} already holds a run; choose another --out or pass --overwrite")
+        for sub in ("plots", "overlays"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _side_color(name: str) -> tuple[int, int, int]:
+    if name.startswith("left"):
+        return LEFT_BGR
+    if name.startswith("right"):
+        return RIGHT_BGR
+    return CENTRE_BGR
+
+
+def draw_overlay(frame_rgb: np.ndarray, model_mask: np.ndarray, joints_px: np.ndarray,
+                 joints_in_view: np.ndarray) -> np.ndarray:
+    """Blend the model's silhouette over a frame and draw its skeleton.
+
+    Args:
+        frame_rgb: (H, W, 3) uint8.
+        model_mask: (H, W) bool, the posed model's silhouette.
+        joints_px: (J, 2) joint-centre pixels.
+        joints_in_view: (J,) bool.
+
+    Returns:
+        (H, W, 3) uint8 RGB. The subject's left is red, the right green, the midline orange.
+    """
+    import cv2
+
+    img = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2BGR)
+    tint = img.copy()
+    tint[model_mask] = (0.45 * tint[model_mask] + 0.55 * np.array([255, 200, 0])).astype(np.uint8)
+    edge = model_mask ^ cv2.erode(model_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    tint[edge] = (255, 255, 0)
+    H, W = img.shape[:2]
+    th = max(2, int(round(max(H, W) / 300)))
+    # bones: joint -> parent joint along the tree
+    for s in range(1, names.NUM_SEGMENTS):
+        j = names.SEGMENT_JOINT[s]
+        p = names.SEGMENT_PARENT[s]
+        pj = names.SEGMENT_JOINT[p]
+        if pj < 0 or not (joints_in_view[j] and joints_in_view[pj]):
+            continue
+        a = tuple(int(round(v)) for v in joints_px[j])
+        b = tuple(int(round(v)) for v in joints_px[pj])
+        cv2.line(tint, a, b, _side_color(names.SEGMENTS[s]), th, cv2.LINE_AA)
+    for j, n in enumerate(names.JOINTS):
+        if joints_in_view[j]:
+            cv2.circle(tint, tuple(int(round(v)) for v in joints_px[j]), th + 2, _side_color(n), -1, cv2.LINE_AA)
+    return cv2.cvtColor(tint, cv2.COLOR_BGR2RGB)
+
+
+def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int] | None = None,
+                   video: bool = False) -> list[Path]:
+    """Overlay PNGs (one per overlay frame, all cameras tiled) and optionally an overlay video."""
+    import cv2
+
+    from .render import render_masks
+
+    cfg = pipeline.config.output
+    T = len(result.times)
+    valid_idx = np.nonzero(result.valid)[0]
+    if not len(valid_idx):
+        return []
+    if frames is None:
+        n = min(cfg.overlay_frames, len(valid_idx))
+        frames = [int(valid_idx[i]) for i in np.linspace(0, len(valid_idx) - 1, n).round().astype(int)]
+    odir = out / "overlays"
+    odir.mkdir(exist_ok=True)
+    rig = capture.rig.to("cpu", torch.float64)
+    faces = model.faces.cpu()
+    written: list[Path] = []
+    cap_frames = result.report["frames"]
+
+    def tile(f: int) -> np.ndarray:
+        img = capture.read_frames([cap_frames[f]])[0]  # (C, 3, H, W)
+        verts = model.pose_rigid(torch.as_tensor(result.poses[f], dtype=model.vertices.dtype,
+                                                 device=model.vertices.device)).cpu().double()
+        jpx, jz = rig.project(torch.as_tensor(result.joint_centers[f]))
+        inview = rig.in_view(jpx, jz).numpy()
+        tiles = []
+        for c in range(len(rig)):
+            w, h = int(rig.sizes[c, 0]), int(rig.sizes[c, 1])
+            mask = render_masks(verts, faces, rig.select([c]))[0].numpy()
+            rgb = img[c].permute(1, 2, 0).numpy()[:h, :w]
+            t = draw_overlay(np.ascontiguousarray(rgb), mask, jpx[c].numpy(), inview[c])
+            cv2.putText(t, capture.cameras[c], (10, 30), cv2.FONT_HERSHEY_SIMPLEX, max(0.6, h / 800),
+                        (255, 255, 255), 2, cv2.LINE_AA)
+            tiles.append(t)
+        th = min(t.shape[0] for t in tiles)
+        tiles = [cv2.resize(t, (int(t.shape[1] * th / t.shape[0]), th)) for t in tiles]
+        mosaic = np.concatenate(tiles, axis=1)
+        scale = min(1.0, 2400 / mosaic.shape[1])
+        if scale < 1:
+            mosaic = cv2.resize(mosaic, (int(mosaic.shape[1] * scale), int(mosaic.shape[0] * scale)),
+                                interpolation=cv2.INTER_AREA)
+        return mosaic
+
+    for f in frames:
+        p = odir / f"overlay_{cap_frames[f]:06d}.png"
+        cv2.imwrite(str(p), cv2.cvtColor(tile(f), cv2.COLOR_RGB2BGR))
+        written.append(p)
+    if video:
+        p = odir / "overlay.mp4"
+        writer = None
+        for f in valid_idx:
+            m = tile(int(f))
+            if writer is None:
+                writer = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"mp4v"), float(capture.fps),
+                                         (m.shape[1], m.shape[0]))
+            writer.write(cv2.cvtColor(m, cv2.COLOR_RGB2BGR))
+        if writer is not None:
+            writer.release()
+            written.append(p)
+    return written
+
+
+def write_run_folder(out: Path, result, config, capture=None, model=None, truth=None, pipeline=None) -> None:
+    """Write every file of the run folder (see the module docstring)."""
+    from .io.csv import write_angles_csv, write_joint_centers_csv
+    from .io.mot import write_mot
+    from .io.trc import write_trc
+
+    rep = result.report
+    times = result.times
+    fps = rep.get("fps", 1.0 / max(np.diff(times).mean(), 1e-9) if len(times) > 1 else 30.0)
+    write_joint_centers_csv(out / "joint_centers.csv", result.joint_centers, times, names.JOINTS)
+    write_trc(out / "joint_centers.trc", result.joint_centers, fps, names.JOINTS, times=times)
+    ang_names = list(result.angles)
+    if ang_names:
+        A = np.stack([result.angles[j] for j in ang_names], axis=1)
+        write_angles_csv(out / "angles.csv", A, times, ang_names)
+        write_mot(out / "angles.mot", A, times, ang_names)
+    np.savez_compressed(out / "segment_poses.npz", poses=result.poses, valid=result.valid, times=times,
+                        frames=np.asarray(rep["frames"]), segments=np.array(names.SEGMENTS),
+                        model=np.array(result.model_name))
+    save_config(config, out / "config.yaml")
+    overlays: list[Path] = []
+    if config.output.overlays and capture is not None and model is not None and pipeline is not None:
+        from .utils import torch_threads
+
+        with torch_threads(1):
+            overlays = write_overlays(out, result, capture, model, pipeline, video=config.output.overlay_video)
+    rep["overlays"] = [str(p.relative_to(out)) for p in overlays]
+    if truth is not None:
+        from .evaluate import evaluate_arrays, read_truth
+
+        tr = read_truth(truth)
+        rep["evaluation"] = evaluate_arrays(result.joint_centers, result.angles, tr, frames=np.asarray(rep["frames"]))
+    write_json(out / "report.json", rep)
+    if config.output.plots:
+        write_report_md(out, result)
+
+
+def write_report_md(out: Path, result) -> Path:
+    """report.md with plots: residuals, IoU and joint mismatch over time, trajectories, knees."""
+    rep = result.report
+    t = np.asarray(result.times)
+    valid = np.asarray(result.valid, dtype=bool)
+    pdir = out / "plots"
+    pdir.mkdir(exist_ok=True)
+    plot_series(pdir / "residuals.png", t, {"rms (mm)": 1000 * np.asarray(rep["residual_rms_m"], dtype=float)},
+                "mm", "ICP residual RMS", valid)
+    iou = {c: np.asarray(v, dtype=float) for c, v in rep["silhouette_iou"].items()}
+    plot_series(pdir / "iou.png", t, iou, "IoU", "model vs observed silhouette IoU per camera", valid)
+    mm = {j: 1000 * np.asarray(v, dtype=float) for j, v in rep["joint_mismatch_m"].items()}
+    plot_series(pdir / "joint_mismatch.png", t, mm, "mm", "soft-joint mismatch per joint", valid)
+    truth = None
+    ev = rep.get("evaluation")
+    plot_joint_trajectories(pdir / "joint_trajectories.png", t, result.joint_centers)
+    if result.angles:
+        plot_knee_angles(pdir / "knee_angles.png", t, result.angles)
+    lines = [f"# torchmocap run report", "", f"- capture: `{rep['capture']}`",
+             f"- frames: {len(t)} ({int(valid.sum())} tracked), {rep['fps']:.3g} fps, cameras: {', '.join(rep['cameras'])}",
+             f"- silhouettes: {rep['silhouette_method']}; voxel size {rep['grid']['voxel_size'] * 100:.3g} cm over "
+             f"{[round(v, 2) for v in rep['grid']['bounds_min']]} – {[round(v, 2) for v in rep['grid']['bounds_max']]} m",
+             f"- body model: {rep['model'].get('name')} (stature {rep['model'].get('stature', float('nan')):.3f} m, "
+             f"volume {rep['model'].get('volume', float('nan')) * 1000:.1f} L)",
+             f"- device: {rep['device']}", ""]
+    rows = [{"camera": c, "mean IoU": v if v is not None else float("nan")} for c, v in rep["silhouette_iou_mean"].items()]
+    lines += ["## Silhouette IoU (tracked model vs observed mask)", "", markdown_table(rows, floatfmt="{:.3f}"), ""]
+    r = np.asarray(rep["residual_rms_m"], dtype=float)
+    r = r[np.isfinite(r)]
+    lines += ["## Fit", "", f"- residual RMS: mean {1000 * r.mean():.1f} mm, max {1000 * r.max():.1f} mm" if len(r) else "- no frame fitted",
+              "", "![residuals](plots/residuals.png)", "", "![iou](plots/iou.png)", "",
+              "![joint mismatch](plots/joint_mismatch.png)", "", "## Joint centres", "",
+              "![trajectories](plots/joint_trajectories.png)", ""]
+    if result.angles:
+        lines += ["## Knee angles", "", "![knee angles](plots/knee_angles.png)", ""]
+    if ev:
+        lines += ["## Accuracy against ground truth", "", markdown_table(ev["table"], floatfmt="{:.2f}"), ""]
+    if rep.get("overlays"):
+        lines += ["## Overlays", ""] + [f"![overlay]({p})" for p in rep["overlays"] if p.endswith(".png")] + [""]
+    tim = rep.get("timings_s", {})
+    lines += ["## Timings", "", markdown_table([{"stage": k, "seconds": v} for k, v in tim.items()], floatfmt="{:.2f}"), ""]
+    if rep["warnings"]:
+        lines += ["## Warnings", ""] + [f"- {w}" for w in rep["warnings"][:200]] + [""]
+    p = out / "report.md"
+    p.write_text("\n".join(lines))
+    return p
+
+
+def print_summary(result) -> None:
+    """A short table on stdout at the end of a run."""
+    rep = result.report
+    valid = np.asarray(result.valid, dtype=bool)
+    r = np.asarray(rep["residual_rms_m"], dtype=float)
+    r = r[np.isfinite(r)]
+    print(f"\ntorchmocap run: {rep['capture']} -> {result.out}")
+    print(f"  frames tracked : {int(valid.sum())}/{len(valid)}")
+    print(f"  body model     : {rep['model'].get('name')} (stature {rep['model'].get('stature', 0):.3f} m)")
+    if len(r):
+        print(f"  residual RMS   : {1000 * r.mean():.1f} mm (mean)")
+    ious = ", ".join(f"{c} {v:.3f}" for c, v in rep["silhouette_iou_mean"].items() if v is not None)
+    print(f"  silhouette IoU : {ious}")
+    ev = rep.get("evaluation")
+    if ev:
+        print(f"  joint error    : {ev['mean_joint_error_mm']:.1f} mm mean over joints and frames")
+        for k in ("knee_flexion_error_deg", "knee_adduction_error_deg"):
+            if k in ev:
+                print(f"  {k.replace('_', ' '):15s}: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}")
+    if rep["warnings"]:
+        print(f"  warnings       : {len(rep['warnings'])} (see report.json)")
+    tim = rep.get("timings_s", {})
+    print("  timings (s)    : " + ", ".join(f"{k} {v:.1f}" for k, v in tim.items()))

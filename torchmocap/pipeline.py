@@ -1,0 +1,541 @@
+"""The end-to-end pipeline: capture -> silhouettes -> hulls -> model selection -> tracking ->
+kinematics -> run folder.
+
+:class:`Pipeline` exposes every stage as a method so that each can be called alone (from a
+notebook, a training loop or a test); :meth:`Pipeline.run` chains them and writes the run folder
+described in ``docs/run_folder.md``. The pipeline holds no global state: two pipelines with
+different configs and devices can live in one process.
+
+Memory: frames, silhouettes and voxel grids are streamed by batches of ``config.batch_size``
+frames. What is kept for the whole sequence is small: the hull surface points (at most
+``hull.max_surface_points`` per frame, about 0.2 MB), the hull statistics, and the silhouettes
+down-sampled to at most :data:`IOU_MAX_SIDE` pixels per side for the model-vs-mask IoU.
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from . import names
+from .cameras import CameraRig
+from .config import RunConfig, load_config, save_config
+from .errors import ConfigError, TorchmocapError
+
+#: Silhouettes are kept for the IoU check at most this many pixels on their longer side.
+IOU_MAX_SIDE = 320
+
+#: Files whose presence marks a folder as an existing run.
+RUN_MARKERS = ("report.json", "joint_centers.csv", "segment_poses.npz")
+
+
+@dataclass
+class HullSequence:
+    """Hull data of T frames, as the tracker and the report need them.
+
+    Attributes:
+        points: (T, N, 3) padded surface points (metres), zero beyond ``lengths``.
+        normals: (T, N, 3) outward normals.
+        lengths: (T,) points per frame.
+        volume: (T,) m³. top: (T,) m above the floor. center: (T, 3) centre of volume.
+        bbox_min, bbox_max: (T, 3).
+        valid: (T,) bool: a non-empty hull.
+        masks_small: (T, C, h, w) bool silhouettes down-sampled for the IoU, or None.
+        small_sizes: (C, 2) (width, height) of each camera's down-sampled mask.
+        frames: (T,) capture frame indices.
+        warnings: one line per problem.
+    """
+
+    points: torch.Tensor
+    normals: torch.Tensor
+    lengths: torch.Tensor
+    volume: torch.Tensor
+    top: torch.Tensor
+    center: torch.Tensor
+    bbox_min: torch.Tensor
+    bbox_max: torch.Tensor
+    valid: torch.Tensor
+    masks_small: Optional[torch.Tensor]
+    small_sizes: Optional[torch.Tensor]
+    frames: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    """What :meth:`Pipeline.run` produced (also written to the run folder)."""
+
+    out: Optional[Path]
+    times: np.ndarray
+    joint_centers: np.ndarray
+    """(T, J, 3) metres; NaN on frames that could not be tracked (flagged in ``valid``)."""
+    poses: np.ndarray
+    """(T, S, 4, 4) chain-consistent segment poses."""
+    angles: dict[str, np.ndarray]
+    """joint name -> (T, 3) degrees (flexion, adduction, rotation)."""
+    valid: np.ndarray
+    report: dict[str, Any]
+    model_name: str
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float32": torch.float32, "float64": torch.float64}[name]
+
+
+def _downsample_masks(masks: torch.Tensor, sizes: torch.Tensor, max_side: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area-average (B, C, H, W) bool masks to at most ``max_side`` px, per-camera sizes kept."""
+    B, C, H, W = masks.shape
+    f = max(1, math.ceil(max(H, W) / max_side))
+    if f == 1:
+        return masks.clone(), sizes.clone()
+    h, w = H // f, W // f
+    m = masks[..., : h * f, : w * f].float().reshape(B, C, h, f, w, f).mean((3, 5)) >= 0.5
+    small = torch.div(sizes, f, rounding_mode="floor")
+    return m, small
+
+
+class Pipeline:
+    """The torchmocap pipeline, configured by a :class:`~torchmocap.config.RunConfig`.
+
+    Args:
+        config: the run configuration (default: the built-in defaults).
+        repository: a loaded body repository to share between runs (default: loaded lazily).
+        progress: show tqdm progress bars.
+    """
+
+    def __init__(self, config: RunConfig | None = None, repository=None, progress: bool = True) -> None:
+        self.config = config or load_config()
+        self._repository = repository
+        self.progress = progress
+        dev = self.config.device
+        if dev.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"config key 'device': {dev!r} requested but CUDA is not available")
+        self.device = torch.device(dev)
+        self.dtype = _dtype(self.config.dtype)
+        self.timings: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _bar(self, total: int, desc: str):
+        return tqdm(total=total, desc=desc, unit="frame", disable=not self.progress, leave=False,
+                    file=sys.stderr, dynamic_ncols=True)
+
+    def _tic(self, stage: str, t0: float) -> None:
+        self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
+
+    @property
+    def repository(self):
+        if self._repository is None:
+            from .body import load_repository
+
+            self._repository = load_repository()
+        return self._repository
+
+    # ------------------------------------------------------------------ capture
+    def open_capture(self, folder: str | Path):
+        """Open a capture folder (:class:`~torchmocap.capture.Capture`)."""
+        from .capture import Capture
+
+        t0 = time.perf_counter()
+        cap = Capture.open(folder)
+        self._tic("capture", t0)
+        return cap
+
+    def frame_indices(self, capture) -> np.ndarray:
+        """Capture frames selected by ``config.start``/``config.stop``."""
+        T = capture.num_frames
+        start = self.config.start
+        stop = T if self.config.stop is None else min(self.config.stop, T)
+        if not 0 <= start < stop:
+            raise ConfigError(f"config keys 'start'/'stop': empty frame range [{start}, {stop}) for a "
+                              f"capture of {T} frames")
+        return np.arange(start, stop)
+
+    # ------------------------------------------------------------------ silhouettes
+    def silhouette_method(self, capture) -> str:
+        m = self.config.silhouettes.method
+        if m == "auto":
+            if capture.has_masks:
+                return "masks"
+            if capture.has_background:
+                return "plate"
+            return "median"
+        if m == "masks" and not capture.has_masks:
+            raise ConfigError(f"silhouettes.method=masks but {capture.folder} has no silhouettes/ folder")
+        if m == "plate" and not capture.has_background:
+            raise ConfigError(f"silhouettes.method=plate but {capture.folder} has no background/ folder")
+        return m
+
+    def _silhouette_params(self):
+        from .silhouettes import SilhouetteParams
+
+        try:
+            return SilhouetteParams(**dict(self.config.silhouettes.params))
+        except TypeError as e:
+            raise ConfigError(f"config key 'silhouettes.params': {e}") from None
+
+    def prepare_silhouettes(self, capture, indices: np.ndarray) -> dict[str, Any]:
+        """Set up the silhouette stage for a capture: the plate, the segmenter or nothing."""
+        method = self.silhouette_method(capture)
+        state: dict[str, Any] = {"method": method, "params": self._silhouette_params()}
+        if method == "plate":
+            state["plate"] = capture.background().to(self.device)
+        elif method == "median":
+            from .silhouettes import median_background
+
+            n = min(len(indices), self.config.silhouettes.median_frames)
+            pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))]
+            state["plate"] = median_background(capture.read_frames(pick.tolist())).to(self.device)
+        elif method == "mediapipe":
+            from .silhouettes import MediaPipeSegmenter
+
+            state["segmenter"] = MediaPipeSegmenter(threshold=self.config.silhouettes.mediapipe_threshold,
+                                                    model_complexity=self.config.silhouettes.mediapipe_complexity)
+        return state
+
+    def silhouettes(self, capture, indices: Sequence[int], state: dict[str, Any],
+                    frames: torch.Tensor | None = None) -> torch.Tensor:
+        """Silhouettes (B, C, H, W) bool of the given frames."""
+        from .silhouettes import clean_masks, subtract_background
+
+        method = state["method"]
+        if method == "masks":
+            return capture.read_masks(list(indices)).to(self.device)
+        if frames is None:
+            frames = capture.read_frames(list(indices))
+        frames = frames.to(self.device)
+        if method in ("plate", "median"):
+            return subtract_background(frames, state["plate"], state["params"])
+        masks = state["segmenter"](frames)
+        return clean_masks(masks, state["params"])
+
+    # ------------------------------------------------------------------ hull
+    def grid(self, capture, state: dict[str, Any] | None = None, indices: np.ndarray | None = None):
+        """The carving volume: ``hull.bounds`` if set, else found by a coarse first pass."""
+        from .hull import VoxelGrid
+
+        h = self.config.hull
+        if h.bounds is not None:
+            b = h.bounds
+            return VoxelGrid.from_bounds(b[:3], b[3:], h.voxel_size), []
+        return self._auto_grid(capture, state, indices)
+
+    def _auto_grid(self, capture, state, indices):
+        """Carve a few evenly spaced frames coarsely over the cameras' region; pad the union box."""
+        from .hull import VoxelGrid, carve_dense, hull_stats
+
+        h = self.config.hull
+        rig = capture.rig.to(self.device, self.dtype)
+        centers = rig.centers
+        lo = centers.amin(0).tolist()
+        hi = centers.amax(0).tolist()
+        region_lo = [lo[0], lo[1], 0.0]
+        region_hi = [hi[0], hi[1], max(2.5, h.max_extent[2])]
+        coarse = VoxelGrid.from_bounds(region_lo, region_hi, h.coarse_voxel_size)
+        n = min(len(indices), h.coarse_frames)
+        pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
+        if state["method"] == "mediapipe":
+            from .silhouettes import MediaPipeSegmenter, clean_masks
+
+            seg = MediaPipeSegmenter(static_image_mode=True, threshold=self.config.silhouettes.mediapipe_threshold,
+                                     model_complexity=self.config.silhouettes.mediapipe_complexity)
+            masks = clean_masks(seg(capture.read_frames(pick).to(self.device)), state["params"])
+        else:
+            masks = self.silhouettes(capture, pick, state)
+        carved = carve_dense(masks, rig, coarse, min_views=self.config.hull.min_views)
+        st = hull_stats(carved, dtype=self.dtype)
+        warn: list[str] = []
+        if not bool(st.valid.any()):
+            warn.append("coarse pass: no frame gave a hull; using the default volume around the origin")
+            ext = h.max_extent
+            return VoxelGrid.from_bounds([-ext[0] / 2, -ext[1] / 2, 0.0], [ext[0] / 2, ext[1] / 2, ext[2]],
+                                         h.voxel_size), warn
+        v = st.valid
+        bmin = st.bbox_min[v].amin(0) - h.margin
+        bmax = st.bbox_max[v].amax(0) + h.margin
+        bmin[2] = max(0.0, float(bmin[2]))
+        size = bmax - bmin
+        ext = torch.tensor(h.max_extent, dtype=size.dtype, device=size.device)
+        if bool((size > ext + 1e-9).any()):
+            warn.append(f"coarse pass: the subject's box {[round(float(s), 2) for s in size]} m exceeds "
+                        f"hull.max_extent {list(h.max_extent)}; clipped around the centre of volume")
+            c = st.center[v].mean(0)
+            half = torch.minimum(size, ext) / 2
+            bmin = torch.maximum(bmin, c - half)
+            bmax = torch.minimum(bmax, c + half)
+            bmin[2] = max(0.0, float(bmin[2]))
+        return VoxelGrid.from_bounds(bmin.tolist(), bmax.tolist(), h.voxel_size), warn
+
+    def carve(self, masks: torch.Tensor, rig: CameraRig, grid):
+        """Carve (B, C, H, W) masks into the grid (dense or coarse-to-fine per the config)."""
+        from .hull import carve_coarse_to_fine, carve_dense
+
+        rig = rig.to(self.device, self.dtype)
+        if self.config.hull.coarse_to_fine:
+            return carve_coarse_to_fine(masks, rig, grid, min_views=self.config.hull.min_views)
+        return carve_dense(masks, rig, grid, min_views=self.config.hull.min_views)
+
+    def hulls(self, capture, indices: np.ndarray | None = None) -> HullSequence:
+        """Silhouettes and hulls of every selected frame, streamed by batches."""
+        from .hull import hull_stats, surface_points
+
+        indices = self.frame_indices(capture) if indices is None else np.asarray(indices)
+        t0 = time.perf_counter()
+        state = self.prepare_silhouettes(capture, indices)
+        grid, warnings = self.grid(capture, state, indices)
+        self._tic("silhouettes", t0)
+        self.last_grid = grid
+        rig = capture.rig
+        pts, nrm, lens, stats, small, small_sizes = [], [], [], [], [], None
+        bs = self.config.batch_size
+        bar = self._bar(len(indices), "silhouettes + hull")
+        for s in range(0, len(indices), bs):
+            idx = indices[s:s + bs].tolist()
+            t0 = time.perf_counter()
+            masks = self.silhouettes(capture, idx, state)
+            self._tic("silhouettes", t0)
+            t0 = time.perf_counter()
+            carved = self.carve(masks, rig, grid)
+            sp = surface_points(carved, max_points=self.config.hull.max_surface_points, dtype=self.dtype)
+            if self.config.hull.surface_offset:
+                # boundary-voxel centres lie on average half a voxel inside the carved surface
+                sp = sp._replace(points=sp.points + sp.normals * (self.config.hull.surface_offset * grid.voxel_size))
+            st = hull_stats(carved, dtype=self.dtype)
+            self._tic("hull", t0)
+            warnings += [w for w in carved.warnings]
+            for b in range(len(idx)):
+                n = int(sp.lengths[b])
+                pts.append(sp.points[b, :n])
+                nrm.append(sp.normals[b, :n])
+                lens.append(n)
+            stats.append(st)
+            m_small, small_sizes = _downsample_masks(masks.cpu(), rig.sizes.cpu(), IOU_MAX_SIDE)
+            small.append(m_small)
+            bar.update(len(idx))
+        bar.close()
+        T = len(indices)
+        N = max(max(lens), 1)
+        P = torch.zeros(T, N, 3, dtype=self.dtype, device=self.device)
+        Q = torch.zeros_like(P)
+        for f in range(T):
+            P[f, : lens[f]] = pts[f]
+            Q[f, : lens[f]] = nrm[f]
+        cat = lambda k: torch.cat([getattr(s, k) for s in stats])  # noqa: E731
+        valid = cat("valid")
+        for f in np.nonzero(~valid.cpu().numpy())[0]:
+            warnings.append(f"frame {int(indices[f])}: empty hull; the frame is marked missing")
+        return HullSequence(P, Q, torch.tensor(lens, device=self.device), cat("volume"), cat("top"),
+                            cat("center"), cat("bbox_min"), cat("bbox_max"), valid,
+                            torch.cat(small), small_sizes, indices, warnings)
+
+    # ------------------------------------------------------------------ body model
+    def select_model(self, hulls: HullSequence):
+        """The repository model closest to the subject's hull in stature and volume.
+
+        Stature and volume are medians over the first ``body.select_frames`` valid frames. The
+        visual hull is a superset of the body (more so with few cameras); its volume is divided by
+        ``body.hull_volume_factor`` before matching (see docs/pipeline.md).
+        """
+        b = self.config.body
+        repo = self.repository
+        info: dict[str, Any] = {}
+        if b.model is not None:
+            idx = int(b.model)
+            info["selected"] = idx
+            info["reason"] = "body.model set in the config"
+        else:
+            v = hulls.valid.cpu().numpy()
+            if not v.any():
+                raise TorchmocapError("no frame gave a non-empty hull; check the silhouettes "
+                                      "(report.md) and the calibration")
+            first = np.nonzero(v)[0][: b.select_frames]
+            stature = float(np.median(hulls.top.cpu().numpy()[first]))
+            volume = float(np.median(hulls.volume.cpu().numpy()[first])) / b.hull_volume_factor
+            ids, dist = repo.select(stature, volume, sex=b.sex, k=min(5, len(repo)))
+            idx = int(ids[0])
+            info.update(hull_stature=stature, hull_volume_corrected=volume,
+                        candidates=[int(i) for i in ids], distances=[float(d) for d in dist], selected=idx)
+        model = repo.model(idx, dtype=self.dtype, device=self.device)
+        info.update(name=model.name, stature=float(model.stature), volume=float(model.volume), sex=model.sex)
+        return model, info
+
+    # ------------------------------------------------------------------ tracking
+    def tracker_options(self):
+        from .icp import ICPOptions, TrackerOptions
+
+        c = self.config.icp
+        icp = ICPOptions(w_H=c.w_point, w_G=c.w_joint, max_iterations=c.iterations, nn=c.backend,
+                         voxel_size=self.config.hull.voxel_size, max_distance=c.max_distance,
+                         symmetric=c.symmetric, damping=c.damping,
+                         max_normal_angle=None if c.max_normal_angle_deg is None else math.radians(c.max_normal_angle_deg))
+        return TrackerOptions(icp=icp, init="hypotheses" if c.init == "hypotheses" else "centroid",
+                              num_hypotheses=c.heading_hypotheses,
+                              first_frame_iterations=c.first_frame_iterations,
+                              first_frame_coarse_iterations=c.first_frame_coarse_iterations,
+                              first_frame_symmetric=c.first_frame_symmetric,
+                              constant_velocity=c.constant_velocity, hard_joints=c.hard_joints)
+
+    def model_points(self, model):
+        """ICP model points (M, 3), normals (M, 3) and labels (M,), sampled uniformly by area.
+
+        Only faces whose three vertices have a skin weight of at least ``body.min_skin_weight`` on
+        the face's segment are sampled: near the joints the skin blends between segments, so a
+        rigid segment cannot follow it (this is what the soft joints are for, not the points).
+        """
+        from .body.model import sample_surface
+
+        w = model.skin_weights
+        f = model.faces
+        lab_v = model.labels
+        face_lab = lab_v[f[:, 0]]
+        own = w[f, face_lab.unsqueeze(-1).expand(-1, 3)]  # (F, 3) weight of each corner on the face's segment
+        keep = (own.amin(-1) >= self.config.body.min_skin_weight) & (lab_v[f] == face_lab.unsqueeze(-1)).all(-1)
+        # never empty a segment: fall back to all of its faces
+        for s in range(names.NUM_SEGMENTS):
+            seg = face_lab == s
+            if bool(seg.any()) and not bool((keep & seg).any()):
+                keep |= seg
+        pts, nrm, lab = sample_surface(model.vertices, f[keep], lab_v, self.config.body.num_points, seed=self.config.seed)
+        return pts.to(self.device, self.dtype), nrm.to(self.device, self.dtype), lab.to(self.device)
+
+    def track(self, model, hulls: HullSequence):
+        """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`)."""
+        from .icp import Tracker
+
+        t0 = time.perf_counter()
+        pts, nrm, lab = self.model_points(model)
+        jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
+        for j, w in self.config.icp.joint_weights.items():
+            jw[names.JOINT_INDEX[j]] = float(w)
+        tracker = Tracker(pts, lab, model.joints.to(self.device, self.dtype), normals=nrm, joint_weights=jw,
+                          options=self.tracker_options())
+        res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center)
+        self._tic("track", t0)
+        return res
+
+    def angles(self, model, poses: torch.Tensor) -> dict[str, np.ndarray]:
+        """Lower-limb joint angles (degrees) of tracked poses (T, S, 4, 4)."""
+        from .kinematics import LOWER_LIMB_JOINTS, angles_from_poses
+
+        a = angles_from_poses(poses.double(), model.rest_frames.double().to(poses.device), LOWER_LIMB_JOINTS)
+        a = a.cpu().numpy()
+        return {j: a[:, k] for k, j in enumerate(LOWER_LIMB_JOINTS)}
+
+    def silhouette_iou(self, model, poses: torch.Tensor, hulls: HullSequence, rig: CameraRig,
+                       valid: np.ndarray) -> np.ndarray:
+        """IoU (T, C) between the posed model's silhouette and the observed (down-sampled) mask."""
+        from .render import render_masks
+        from .silhouettes import mask_iou
+
+        if hulls.masks_small is None:
+            return np.full((len(valid), len(rig)), np.nan)
+        small = rig.with_sizes(hulls.small_sizes).to("cpu", torch.float32)
+        T, C = hulls.masks_small.shape[:2]
+        out = np.full((T, C), np.nan)
+        verts = model.pose_rigid(poses.to(self.device, self.dtype)).cpu().float()
+        faces = model.faces.cpu()
+        for c in range(C):
+            cam = small.select([c])
+            w, h = int(cam.sizes[0, 0]), int(cam.sizes[0, 1])
+            for f in range(T):
+                if not valid[f]:
+                    continue
+                m = render_masks(verts[f], faces, cam, cull_backfaces=True)[0]
+                obs = hulls.masks_small[f, c, :h, :w]
+                out[f, c] = float(mask_iou(m[None], obs[None])[0])
+        return out
+
+    # ------------------------------------------------------------------ the whole run
+    def run(self, capture_dir: str | Path, out: str | Path | None = None, overwrite: bool = False,
+            truth: str | Path | None = None) -> RunResult:
+        """Run every stage on a capture folder and write the run folder ``out`` (if given)."""
+        from .outputs import prepare_run_folder, write_run_folder
+
+        self.timings = {}
+        out_path = prepare_run_folder(out, overwrite) if out is not None else None
+        t_all = time.perf_counter()
+        capture = self.open_capture(capture_dir)
+        indices = self.frame_indices(capture)
+        hulls = self.hulls(capture, indices)
+        t0 = time.perf_counter()
+        model, selection = self.select_model(hulls)
+        self._tic("select", t0)
+        res = self.track(model, hulls)
+        valid = (res.valid & hulls.valid).cpu().numpy()
+        t0 = time.perf_counter()
+        angles = self.angles(model, res.poses)
+        self._tic("kinematics", t0)
+        t0 = time.perf_counter()
+        from .utils import torch_threads
+
+        with torch_threads(1 if self.device.type == "cpu" else None):
+            iou = self.silhouette_iou(model, res.poses, hulls, capture.rig, valid)
+        self._tic("iou", t0)
+        times = capture.times.cpu().numpy()[indices]
+        jc = res.joint_centers.detach().cpu().double().numpy().copy()
+        jc[~valid] = np.nan
+        for j in angles:
+            angles[j] = angles[j].copy()
+            angles[j][~valid] = np.nan
+        warnings = list(capture.warnings) + hulls.warnings + list(res.warnings)
+        self.timings["total"] = time.perf_counter() - t_all
+        report = {
+            "capture": str(capture_dir),
+            "frames": indices.tolist(),
+            "times": times.tolist(),
+            "cameras": capture.cameras,
+            "fps": float(capture.fps),
+            "silhouette_method": self.silhouette_method(capture),
+            "grid": {"bounds_min": list(self.last_grid.bounds_min), "bounds_max": list(self.last_grid.bounds_max),
+                     "voxel_size": self.last_grid.voxel_size, "shape": list(self.last_grid.shape)},
+            "model": selection,
+            "valid": valid.tolist(),
+            "residual_rms_m": res.rms.cpu().numpy().tolist(),
+            "icp_iterations": res.iterations.cpu().numpy().tolist(),
+            "joint_mismatch_m": {j: res.joint_mismatch[:, k].cpu().numpy().tolist() for k, j in enumerate(names.JOINTS)},
+            "hull": {"volume_m3": hulls.volume.cpu().numpy().tolist(), "top_m": hulls.top.cpu().numpy().tolist(),
+                     "surface_points": hulls.lengths.cpu().numpy().tolist()},
+            "silhouette_iou": {c: iou[:, k].tolist() for k, c in enumerate(capture.cameras)},
+            "silhouette_iou_mean": {c: float(np.nanmean(iou[:, k])) if np.isfinite(iou[:, k]).any() else None
+                                    for k, c in enumerate(capture.cameras)},
+            "warnings": warnings,
+            "timings_s": dict(self.timings),
+            "device": str(self.device),
+        }
+        result = RunResult(out_path, times, jc, res.poses.detach().cpu().double().numpy(), angles, valid, report,
+                           model.name)
+        if out_path is not None:
+            t0 = time.perf_counter()
+            write_run_folder(out_path, result, self.config, capture=capture, model=model, truth=truth,
+                             pipeline=self)
+            report["timings_s"]["write"] = time.perf_counter() - t0
+        capture.close()
+        return result
+
+
+def cli_run(config: str | None, captures: Sequence[str], out: str, overrides: Sequence[str],
+            overwrite: bool = False, device: str | None = None) -> int:
+    """``torchmocap run``: one capture, or several sharing one loaded model and device."""
+    ov = list(overrides)
+    if device is not None:
+        ov.append(f"device={device}")
+    cfg = load_config(config, ov)
+    pipe = Pipeline(cfg)
+    outs = [Path(out)] if len(captures) == 1 else [Path(out) / Path(c).name for c in captures]
+    results = []
+    for cap, o in zip(captures, outs):
+        if not Path(cap).is_dir():
+            raise TorchmocapError(f"capture folder not found: {cap}")
+        res = pipe.run(cap, o, overwrite=overwrite)
+        results.append(res)
+        from .outputs import print_summary
+
+        print_summary(res)
+    return 0
