@@ -36,7 +36,7 @@ class SilhouetteConfig:
 
 @dataclass
 class HullConfig:
-    voxel_size: float = 0.02
+    voxel_size: float = 0.01
     """Finest voxel edge, metres."""
     bounds: Optional[list[float]] = None
     """Carving volume [xmin, ymin, zmin, xmax, ymax, zmax] in metres; None: from the cameras'
@@ -114,6 +114,11 @@ class ICPConfig:
     """Use hull -> model pairs as well in the regular first-frame solve."""
     constant_velocity: bool = True
     """Predict each frame from the two before it."""
+    refine_joints: int = 1
+    """Passes of functional joint-centre refinement: the joints are re-estimated from the tracked
+    segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints)."""
+    joint_prior: float = 0.3
+    """Weight of the model's joint position in that refinement (fixes what the motion leaves open)."""
     damping: float = 1e-3
     """Levenberg damping."""
 

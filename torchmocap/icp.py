@@ -1303,3 +1303,57 @@ def forward_kinematics(
         else:
             poses[s] = poses[SEGMENT_PARENT[s]] @ loc
     return torch.stack(poses, 1)
+
+
+# --------------------------------------------------------------------------------------------
+# Functional joint centres
+# --------------------------------------------------------------------------------------------
+
+
+def functional_joints(
+    poses: torch.Tensor,
+    joints: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    prior_weight: float = 0.3,
+    pairs: Sequence[Sequence[int]] | torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Joint centres that best explain a tracked sequence (symmetrical centre of rotation, SCoRE).
+
+    For each joint, the points ``c_p`` (in the proximal segment's rest coordinates) and ``c_d``
+    (in the distal's) minimise ``Σ_t |T_p(t) c_p − T_d(t) c_d|²`` over the valid frames, plus
+    ``prior_weight² · T · (|c_p − q|² + |c_d − q|²)`` towards the model's joint ``q``, which fixes
+    the directions the motion does not determine (the axis of a hinge, a joint that hardly
+    moves). The new joint is their midpoint. With soft joints the tracked segments follow the
+    data, so their relative motion reveals where the subject's joints really are (Ehrig et al.,
+    J. Biomech. 2006), a kinematic chain that no repository model has exactly.
+
+    Args:
+        poses: (T, S, 4, 4) tracked world-from-rest segment poses (the soft ones).
+        joints: (J, 3) the model's rest joints q.
+        valid: (T,) bool frames to use (default all).
+        prior_weight: the regularisation weight above (dimensionless).
+        pairs: (J, 2) proximal/distal segments (default ``names.JOINT_PAIRS``).
+
+    Returns:
+        (J, 3) refined rest joints, in the dtype of ``joints``.
+    """
+    check_shape(poses, ["T", "S", "4", "4"], "poses")
+    pr = _pairs_tensor(pairs, poses.device)
+    P = poses.to(torch.float64)
+    if valid is not None:
+        P = P[valid.to(P.device)]
+    T = P.shape[0]
+    q = joints.to(torch.float64)
+    if T < 2:
+        return joints.clone()
+    Rp, tp = P[:, pr[:, 0], :3, :3], P[:, pr[:, 0], :3, 3]  # (T, J, 3, 3), (T, J, 3)
+    Rd, td = P[:, pr[:, 1], :3, :3], P[:, pr[:, 1], :3, 3]
+    A = torch.cat([Rp, -Rd], -1).permute(1, 0, 2, 3).reshape(pr.shape[0], 3 * T, 6)  # (J, 3T, 6)
+    b = (td - tp).permute(1, 0, 2).reshape(pr.shape[0], 3 * T)
+    lam2 = prior_weight ** 2 * T
+    eye6 = torch.eye(6, dtype=torch.float64, device=P.device)
+    AtA = A.transpose(1, 2) @ A + lam2 * eye6
+    Atb = (A.transpose(1, 2) @ b.unsqueeze(-1)).squeeze(-1) + lam2 * torch.cat([q, q], -1)
+    c = torch.linalg.solve(AtA, Atb)  # (J, 6)
+    out = 0.5 * (c[:, :3] + c[:, 3:])
+    return out.to(joints.dtype)

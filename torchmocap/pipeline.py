@@ -414,9 +414,18 @@ class Pipeline:
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
         for j, w in self.config.icp.joint_weights.items():
             jw[names.JOINT_INDEX[j]] = float(w)
-        tracker = Tracker(pts, lab, model.joints.to(self.device, self.dtype), normals=nrm, joint_weights=jw,
-                          options=self.tracker_options())
-        res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center)
+        from .icp import functional_joints
+
+        joints = model.joints.to(self.device, self.dtype)
+        opts = self.tracker_options()
+        res = None
+        for p in range(1 + self.config.icp.refine_joints):
+            if res is not None:
+                # re-estimate the joints from the soft segments' relative motion, then track again
+                joints = functional_joints(res.soft_poses, joints, res.valid, self.config.icp.joint_prior)
+            tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=opts)
+            res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center)
+        self.tracked_joints = joints
         self._tic("track", t0)
         return res
 
