@@ -114,9 +114,13 @@ class ICPConfig:
     """Use hull -> model pairs as well in the regular first-frame solve."""
     constant_velocity: bool = True
     """Predict each frame from the two before it."""
-    refine_joints: int = 1
+    refine_joints: int = 0
     """Passes of functional joint-centre refinement: the joints are re-estimated from the tracked
-    segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints)."""
+    segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints).
+    Off by default: on the demo (24 gait frames) it did not reduce the joint error (measured
+    36.3 mm without, 36.1-37.1 mm with one pass)."""
+    refine_joint_scale: float = 0.05
+    """w_G is multiplied by this in the passes whose poses feed the refinement."""
     joint_prior: float = 0.3
     """Weight of the model's joint position in that refinement (fixes what the motion leaves open)."""
     damping: float = 1e-3
@@ -143,6 +147,9 @@ class RunConfig:
     """float32 or float64 for the tensor stages (the normal equations are always float64)."""
     batch_size: int = 8
     """Frames per batch in the silhouette, hull and tracking stages."""
+    threads: int = 1
+    """torch CPU threads during a run (0: torch's default). The stages issue many small tensor
+    operations; on a 2-core machine with any other load, 2 threads measured 5-25x slower than 1."""
     start: int = 0
     """First frame."""
     stop: Optional[int] = None
@@ -162,8 +169,19 @@ def _merge(base: Any, other: Any, source: str) -> Any:
         key = getattr(e, "full_key", None) or ""
         msg = str(e).splitlines()[0]
         if "not in struct" in msg or "Key '" in msg and "not" in msg:
-            raise ConfigError(f"{source}: unknown config key '{key}'") from None
+            raise ConfigError(f"{source}: unknown config key '{key}'{_known_keys(base, key)}") from None
         raise ConfigError(f"{source}: invalid value for '{key}': {msg}") from None
+
+
+def _known_keys(base: Any, key: str) -> str:
+    """``"; known keys in 'icp': [...]"`` for an unknown ``key`` (empty when not found)."""
+    parent = key.rsplit(".", 1)[0] if "." in key else ""
+    try:
+        node = OmegaConf.select(base, parent) if parent else base
+        known = sorted(str(k) for k in node.keys())
+    except Exception:  # not a mapping, or the parent itself is unknown
+        return ""
+    return f"; known keys in '{parent}': {known}" if parent else f"; known top-level keys: {known}"
 
 
 def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> RunConfig:

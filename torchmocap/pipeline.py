@@ -419,11 +419,17 @@ class Pipeline:
         joints = model.joints.to(self.device, self.dtype)
         opts = self.tracker_options()
         res = None
-        for p in range(1 + self.config.icp.refine_joints):
+        passes = 1 + self.config.icp.refine_joints
+        for p in range(passes):
             if res is not None:
                 # re-estimate the joints from the soft segments' relative motion, then track again
                 joints = functional_joints(res.soft_poses, joints, res.valid, self.config.icp.joint_prior)
-            tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=opts)
+            o = opts
+            if p < passes - 1:
+                # a refinement pass lets the segments follow the data more freely, so that their
+                # relative motion shows the subject's joints rather than the model's
+                o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
+            tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o)
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center)
         self.tracked_joints = joints
         self._tic("track", t0)
@@ -465,6 +471,12 @@ class Pipeline:
     def run(self, capture_dir: str | Path, out: str | Path | None = None, overwrite: bool = False,
             truth: str | Path | None = None) -> RunResult:
         """Run every stage on a capture folder and write the run folder ``out`` (if given)."""
+        from .utils import torch_threads
+
+        with torch_threads(self.config.threads or None):
+            return self._run(capture_dir, out, overwrite, truth)
+
+    def _run(self, capture_dir, out, overwrite, truth) -> RunResult:
         from .outputs import prepare_run_folder, write_run_folder
 
         self.timings = {}
