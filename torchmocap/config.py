@@ -70,6 +70,11 @@ class BodyConfig:
     """Restrict selection to 'female' or 'male'."""
     num_points: int = 3000
     """Model surface points used by the ICP."""
+    scale_to_stature: bool = True
+    """Scale the selected model uniformly to the hull's stature (the highest hull top over the
+    selection frames)."""
+    max_scale: float = 0.08
+    """The scale stays within 1 ± this."""
     min_skin_weight: float = 0.8
     """ICP model points come only from faces whose vertices all weigh at least this on their own
     segment (0 = the whole surface); skin that blends between segments is left to the soft joints."""

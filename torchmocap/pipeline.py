@@ -366,6 +366,31 @@ class Pipeline:
         info.update(name=model.name, stature=float(model.stature), volume=float(model.volume), sex=model.sex)
         return model, info
 
+    def scale_model(self, model, hulls: HullSequence, info: dict[str, Any]):
+        """Scale the selected model uniformly (about the floor origin) to the hull's stature.
+
+        Repository statures come in steps of about 9 cm; a uniform scale closes that gap. The
+        hull's stature is the highest hull top over the selection frames (a walking subject's
+        head dips during the gait cycle), and the scale is clipped to ``body.max_scale``.
+        """
+        from .body.model import ArticulatedModel
+
+        b = self.config.body
+        v = hulls.valid.cpu().numpy()
+        if not b.scale_to_stature or not v.any():
+            return model
+        first = np.nonzero(v)[0][: max(b.select_frames, 1)]
+        top = float(hulls.top.cpu().numpy()[first].max())
+        s = float(np.clip(top / float(model.stature), 1 - b.max_scale, 1 + b.max_scale))
+        frames = model.rest_frames.clone()
+        frames[:, :3, 3] *= s
+        scaled = ArticulatedModel(model.vertices * s, model.faces, model.labels, model.skin_weights,
+                                  model.joints * s, frames, float(model.stature) * s,
+                                  float(model.volume) * s ** 3, sex=model.sex, phenotype=model.phenotype,
+                                  name=model.name)
+        info.update(scale=s, scaled_stature=float(scaled.stature))
+        return scaled
+
     # ------------------------------------------------------------------ tracking
     def tracker_options(self):
         from .icp import ICPOptions, TrackerOptions
@@ -487,6 +512,7 @@ class Pipeline:
         hulls = self.hulls(capture, indices)
         t0 = time.perf_counter()
         model, selection = self.select_model(hulls)
+        model = self.scale_model(model, hulls, selection)
         self._tic("select", t0)
         res = self.track(model, hulls)
         valid = (res.valid & hulls.valid).cpu().numpy()
