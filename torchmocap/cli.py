@@ -19,10 +19,26 @@ def _cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(out=a.out, overwrite=True, device=a.device, frames=a.frames, cameras=a.cameras)
 
 
+def split_run_arguments(items: Sequence[str]) -> tuple[str | None, list[str]]:
+    """Split ``run``'s free arguments into the config file (no ``=``) and ``key=value`` overrides.
+
+    Raises:
+        ConfigError: more than one argument without ``=``.
+    """
+    from .errors import ConfigError
+
+    paths = [s for s in items if "=" not in s]
+    if len(paths) > 1:
+        raise ConfigError(f"expected at most one config file and key=value overrides, got {paths} "
+                          "(an override needs '=', e.g. icp.w_joint=5)")
+    return (paths[0] if paths else None), [s for s in items if "=" in s]
+
+
 def _cmd_run(a: argparse.Namespace) -> int:
     from .pipeline import cli_run
 
-    return cli_run(config=a.config, captures=a.capture, out=a.out, overrides=a.overrides,
+    config, overrides = split_run_arguments(a.args)
+    return cli_run(config=config, captures=a.capture, out=a.out, overrides=overrides,
                    overwrite=a.overwrite, device=a.device)
 
 
@@ -72,13 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="track a capture folder and write a run folder")
-    r.add_argument("config", nargs="?", default=None, help="config YAML (default: built-in defaults)")
+    r.add_argument("args", nargs="*", default=[], metavar="[CONFIG.yaml] [key=value ...]",
+                   help="an optional config YAML (default: built-in defaults) and dotted config "
+                        "overrides key=value, before or after the options")
     r.add_argument("--capture", required=True, action="append",
                    help="capture folder; repeat to process several captures with one loaded model")
     r.add_argument("--out", required=True, help="run folder (one sub-folder per capture when several)")
     r.add_argument("--device", default=None, help="cpu or cuda (overrides the config's device)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
-    r.add_argument("overrides", nargs="*", default=[], help="dotted config overrides, key=value")
     r.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("synth", help="write a synthetic capture folder with ground truth")
@@ -112,7 +129,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # argparse gives a sub-command's positionals only one stretch of the command line, so the
+    # config and overrides of ``run`` placed after its options come back as extras: take them.
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        if args.command != "run" or any(x.startswith("-") for x in extra):
+            parser.error("unrecognized arguments: " + " ".join(extra))
+        args.args = list(args.args) + extra
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return int(func(args) or 0)

@@ -54,6 +54,9 @@ class HullConfig:
     of the voxel size (a boundary voxel's centre lies on average half a voxel inside the surface)."""
     coarse_voxel_size: float = 0.05
     """Voxel size of the coarse first pass that finds the carving volume when ``bounds`` is None."""
+    coarse_min_views: Optional[int] = None
+    """Views needed by the coarse pass (None: C - C // 4, e.g. 3 of 4, 6 of 8): over the whole
+    cameras' region, voxels seen by only two cameras form phantom blobs larger than the subject."""
     coarse_frames: int = 5
     """Evenly spaced frames carved by the coarse first pass."""
     margin: float = 0.25

@@ -33,9 +33,6 @@ from .errors import ConfigError, TorchmocapError
 #: Silhouettes are kept for the IoU check at most this many pixels on their longer side.
 IOU_MAX_SIDE = 320
 
-#: Files whose presence marks a folder as an existing run.
-RUN_MARKERS = ("report.json", "joint_centers.csv", "segment_poses.npz")
-
 
 @dataclass
 class HullSequence:
@@ -249,7 +246,20 @@ class Pipeline:
             masks = clean_masks(seg(capture.read_frames(pick).to(self.device)), state["params"])
         else:
             masks = self.silhouettes(capture, pick, state)
-        carved = carve_dense(masks, rig, coarse, min_views=self.config.hull.min_views)
+        C = len(rig)
+        mv = h.coarse_min_views or max(h.min_views, C - C // 4)
+        carved = carve_dense(masks, rig, coarse, min_views=min(mv, C))
+        # with few cameras, voxels seen by only some of them form phantom blobs far from the
+        # subject: keep each frame's largest connected blob
+        from scipy import ndimage
+
+        occ = carved.occupancy.cpu().numpy()
+        for b in range(occ.shape[0]):
+            lab, n = ndimage.label(occ[b])
+            if n > 1:
+                sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+                occ[b] = lab == (1 + int(np.argmax(sizes)))
+        carved = carved.with_occupancy(torch.from_numpy(occ).to(carved.occupancy.device))
         st = hull_stats(carved, dtype=self.dtype)
         warn: list[str] = []
         if not bool(st.valid.any()):
@@ -267,10 +277,12 @@ class Pipeline:
             warn.append(f"coarse pass: the subject's box {[round(float(s), 2) for s in size]} m exceeds "
                         f"hull.max_extent {list(h.max_extent)}; clipped around the centre of volume")
             c = st.center[v].mean(0)
-            half = torch.minimum(size, ext) / 2
-            bmin = torch.maximum(bmin, c - half)
-            bmax = torch.minimum(bmax, c + half)
-            bmin[2] = max(0.0, float(bmin[2]))
+            over = size > ext  # clip only the axes that do not fit, around the centre of volume
+            bmin = torch.where(over, torch.maximum(bmin, c - ext / 2), bmin)
+            bmax = torch.where(over, torch.minimum(bmax, c + ext / 2), bmax)
+            if bool(over[2]):  # vertically, keep the floor and cut at the top
+                bmin[2] = max(0.0, float(bmin[2]))
+                bmax[2] = bmin[2] + ext[2]
         return VoxelGrid.from_bounds(bmin.tolist(), bmax.tolist(), h.voxel_size), warn
 
     def carve(self, masks: torch.Tensor, rig: CameraRig, grid):
@@ -413,6 +425,7 @@ class Pipeline:
         Only faces whose three vertices have a skin weight of at least ``body.min_skin_weight`` on
         the face's segment are sampled: near the joints the skin blends between segments, so a
         rigid segment cannot follow it (this is what the soft joints are for, not the points).
+        A segment keeps at least its most rigid half of faces whatever the threshold.
         """
         from .body.model import sample_surface
 
@@ -421,12 +434,15 @@ class Pipeline:
         lab_v = model.labels
         face_lab = lab_v[f[:, 0]]
         own = w[f, face_lab.unsqueeze(-1).expand(-1, 3)]  # (F, 3) weight of each corner on the face's segment
-        keep = (own.amin(-1) >= self.config.body.min_skin_weight) & (lab_v[f] == face_lab.unsqueeze(-1)).all(-1)
-        # never empty a segment: fall back to all of its faces
+        rigid = own.amin(-1) * (lab_v[f] == face_lab.unsqueeze(-1)).all(-1)  # (F,) 0 where labels mix
+        keep = rigid >= self.config.body.min_skin_weight
+        # keep at least half of every segment's faces (anny's pelvis is mostly blended skin)
         for s in range(names.NUM_SEGMENTS):
             seg = face_lab == s
-            if bool(seg.any()) and not bool((keep & seg).any()):
-                keep |= seg
+            n = int(seg.sum())
+            if n and int((keep & seg).sum()) < n // 2:
+                thr = rigid[seg].sort(descending=True).values[n // 2 - 1] if n > 1 else rigid[seg][0]
+                keep |= seg & (rigid >= thr)
         pts, nrm, lab = sample_surface(model.vertices, f[keep], lab_v, self.config.body.num_points, seed=self.config.seed)
         return pts.to(self.device, self.dtype), nrm.to(self.device, self.dtype), lab.to(self.device)
 

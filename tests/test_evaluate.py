@@ -1,0 +1,220 @@
+"""Accuracy metrics against ground truth: CMC, joint-centre errors, knee-angle errors and the
+``torchmocap evaluate`` command on a hand-made run folder."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from torchmocap import names
+from torchmocap.errors import TorchmocapError
+from torchmocap.evaluate import cli_evaluate, cmc, evaluate_arrays, read_truth
+from torchmocap.io.csv import write_angles_csv, write_joint_centers_csv
+
+ANGLE_JOINTS = ("left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle")
+
+
+def _offset_cmc(a: np.ndarray, d: float) -> float:
+    """CMC of curve ``a`` (F,) against ``a + d``, derived by hand from Kadaba's formula (G = 2).
+
+    Per frame the two curves average to a + d/2, so the within-frame sum of squares is
+    2F(d/2)²; over F(G-1) = F degrees of freedom that is d²/2. About the grand mean
+    ā + d/2 the two curves are (a-ā) ∓ d/2: the cross terms cancel and the total sum of squares
+    is 2F·var(a) + F·d²/2 (var the population variance), over GF-1 = 2F-1 degrees of freedom.
+    """
+    F = len(a)
+    var = np.mean((a - a.mean()) ** 2)
+    within = d ** 2 / 2
+    total = (2 * F * var + F * d ** 2 / 2) / (2 * F - 1)
+    return float(np.sqrt(1 - within / total))
+
+
+def test_cmc_identical_curves_is_one():
+    t = np.linspace(0, 1, 50)
+    a = 30 * np.sin(2 * np.pi * t) + 10
+    assert cmc(a, a.copy()) == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("d", [1.0, 5.0, 15.0])
+def test_cmc_offset_curve_matches_the_analytic_value(d):
+    t = np.linspace(0, 1, 101)
+    a = 20 * np.sin(2 * np.pi * t) + 5 * np.cos(6 * np.pi * t)
+    want = _offset_cmc(a, d)
+    assert cmc(a, a + d) == pytest.approx(want, rel=1e-12)
+    assert cmc(a + d, a) == pytest.approx(want, rel=1e-12)  # symmetric
+    assert 0 < want < 1
+
+
+def test_cmc_decreases_with_the_offset():
+    t = np.linspace(0, 1, 60)
+    a = 20 * np.sin(2 * np.pi * t)
+    values = [cmc(a, a + d) for d in (0.5, 2, 8, 16)]
+    assert all(x > y for x, y in zip(values, values[1:]))
+
+
+def test_cmc_nan_handling():
+    t = np.linspace(0, 1, 40)
+    a = 20 * np.sin(2 * np.pi * t)
+    b = a + 3.0
+    a_nan, b_nan = a.copy(), b.copy()
+    a_nan[[3, 10]] = np.nan
+    b_nan[[20]] = np.nan
+    keep = np.ones(40, bool)
+    keep[[3, 10, 20]] = False
+    # frames where either curve is NaN are dropped from both
+    assert cmc(a_nan, b_nan) == pytest.approx(_offset_cmc(a[keep], 3.0), rel=1e-12)
+    # fewer than 3 common frames, constant curves, or an offset larger than the motion: NaN
+    few = np.full(40, np.nan)
+    few[:2] = 1.0
+    assert np.isnan(cmc(few, few))
+    assert np.isnan(cmc(np.ones(10), np.ones(10)))
+    assert np.isnan(cmc(a, a + 1000.0))
+
+
+def _truth(T: int, seed: int = 0, with_angles: bool = True):
+    rng = np.random.default_rng(seed)
+    joints = rng.normal(0, 0.3, (T, names.NUM_JOINTS, 3)) + np.array([0, 0, 1.0])
+    tr = {"joints": joints, "joint_names": list(names.JOINTS), "times": np.arange(T) / 30.0,
+          "frames": np.arange(T)}
+    if with_angles:
+        t = np.linspace(0, 1, T)
+        tr["angles"] = {j: np.stack([40 * np.sin(2 * np.pi * t + k), 5 * np.cos(2 * np.pi * t + k),
+                                     3 * np.sin(4 * np.pi * t + k)], -1) for k, j in enumerate(ANGLE_JOINTS)}
+    return tr
+
+
+def test_constant_10mm_offset_gives_10mm_per_joint():
+    T = 12
+    tr = _truth(T)
+    offset = np.array([0.006, -0.008, 0.0])  # |offset| = 10 mm
+    jc = tr["joints"] + offset
+    ev = evaluate_arrays(jc, {}, {k: v for k, v in tr.items() if k != "angles"})
+    assert set(ev["per_joint"]) == set(names.JOINTS)
+    for j, v in ev["per_joint"].items():
+        assert v["mean_mm"] == pytest.approx(10.0, abs=1e-9), j
+        assert v["rms_mm"] == pytest.approx(10.0, abs=1e-9), j
+        assert v["max_mm"] == pytest.approx(10.0, abs=1e-9), j
+    assert ev["mean_joint_error_mm"] == pytest.approx(10.0, abs=1e-9)
+    assert ev["frames_evaluated"] == T
+    assert len(ev["table"]) == names.NUM_JOINTS
+
+
+def test_frames_index_the_truth_and_nan_frames_are_skipped():
+    tr = _truth(20, with_angles=False)
+    frames = np.array([5, 6, 7, 8])
+    jc = tr["joints"][frames].copy()
+    jc[:, :, 2] += 0.020          # 20 mm up on every joint
+    jc[1] = np.nan                # an untracked frame
+    jc[3, names.JOINT_INDEX["left_knee"]] = tr["joints"][8, names.JOINT_INDEX["left_knee"]] + [0, 0.05, 0]
+    ev = evaluate_arrays(jc, {}, tr, frames=frames)
+    assert ev["frames_evaluated"] == 3
+    assert ev["per_joint"]["neck"]["mean_mm"] == pytest.approx(20.0, abs=1e-9)
+    lk = ev["per_joint"]["left_knee"]
+    # left knee: 20, 20 and 50 mm (the NaN frame dropped)
+    assert lk["mean_mm"] == pytest.approx(30.0, abs=1e-9)
+    assert lk["rms_mm"] == pytest.approx(np.sqrt((20 ** 2 + 20 ** 2 + 50 ** 2) / 3), abs=1e-9)
+    assert lk["max_mm"] == pytest.approx(50.0, abs=1e-9)
+    with pytest.raises(TorchmocapError, match="frame 25"):
+        evaluate_arrays(jc, {}, tr, frames=np.array([5, 6, 7, 25]))
+
+
+def test_knee_angle_error_mean_and_sd():
+    T = 30
+    tr = _truth(T)
+    rng = np.random.default_rng(1)
+    angles = {j: a.copy() for j, a in tr["angles"].items()}
+    # left knee flexion 2° too high on every frame; right knee flexion ±4° alternating:
+    # pooled absolute errors are T twos and T fours -> mean 3, SD 1.
+    angles["left_knee"][:, 0] += 2.0
+    angles["right_knee"][:, 0] += 4.0 * np.where(np.arange(T) % 2 == 0, 1.0, -1.0)
+    # adduction: random errors on both knees; the expected value is computed from them directly
+    e_l = rng.normal(0, 1.5, T)
+    e_r = rng.normal(0.5, 1.0, T)
+    angles["left_knee"][:, 1] += e_l
+    angles["right_knee"][:, 1] += e_r
+    # hips: a constant 3° flexion bias, an untracked frame
+    angles["left_hip"][:, 0] += 3.0
+    angles["left_hip"][4] = np.nan
+    ev = evaluate_arrays(tr["joints"].copy(), angles, tr)
+    assert ev["knee_flexion_error_deg"]["mean"] == pytest.approx(3.0, abs=1e-9)
+    assert ev["knee_flexion_error_deg"]["sd"] == pytest.approx(1.0, abs=1e-9)
+    pooled = np.abs(np.concatenate([e_l, e_r]))
+    assert ev["knee_adduction_error_deg"]["mean"] == pytest.approx(pooled.mean(), abs=1e-9)
+    assert ev["knee_adduction_error_deg"]["sd"] == pytest.approx(pooled.std(), abs=1e-9)
+    hip = ev["angles"]["left_hip"]["flexion"]
+    assert hip["bias_deg"] == pytest.approx(3.0, abs=1e-9)
+    assert hip["mae_deg"] == pytest.approx(3.0, abs=1e-9)
+    assert hip["rom_error_deg"] == pytest.approx(0.0, abs=1e-9)
+    ok = np.isfinite(angles["left_hip"][:, 0])
+    assert hip["cmc"] == pytest.approx(_offset_cmc(tr["angles"]["left_hip"][ok, 0], 3.0), rel=1e-9)
+    # an untouched angle is perfect
+    rr = ev["angles"]["right_ankle"]["rotation"]
+    assert rr["mae_deg"] == pytest.approx(0.0, abs=1e-12) and rr["cmc"] == pytest.approx(1.0, abs=1e-12)
+
+
+def _fake_run(tmp_path, T=10, offset=(0.0, 0.0, 0.010), knee_bias=2.0):
+    """A run folder and a truth folder written with the project's own writers."""
+    tr = _truth(T)
+    times = np.arange(T) / 30.0
+    truth_dir = tmp_path / "capture"
+    (truth_dir / "truth").mkdir(parents=True)
+    write_joint_centers_csv(truth_dir / "ground_truth.csv", tr["joints"], times, names.JOINTS)
+    A = np.stack([tr["angles"][j] for j in ANGLE_JOINTS], 1)
+    write_angles_csv(truth_dir / "truth" / "angles.csv", A, times, ANGLE_JOINTS)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_joint_centers_csv(run / "joint_centers.csv", tr["joints"] + np.asarray(offset), times, names.JOINTS)
+    A_run = A.copy()
+    A_run[:, [1, 4], 0] += knee_bias
+    write_angles_csv(run / "angles.csv", A_run, times, ANGLE_JOINTS)
+    np.savez_compressed(run / "segment_poses.npz", poses=np.tile(np.eye(4), (T, names.NUM_SEGMENTS, 1, 1)),
+                        valid=np.ones(T, bool), times=times, frames=np.arange(T))
+    return run, truth_dir / "ground_truth.csv", tr
+
+
+def test_read_truth_finds_the_angles(tmp_path):
+    _, truth_csv, tr = _fake_run(tmp_path)
+    got = read_truth(truth_csv)
+    assert got["joint_names"] == list(names.JOINTS)
+    np.testing.assert_allclose(got["joints"], tr["joints"], rtol=0, atol=1e-12)
+    assert set(got["angles"]) == set(ANGLE_JOINTS)
+    np.testing.assert_allclose(got["angles"]["left_knee"], tr["angles"]["left_knee"], rtol=0, atol=1e-12)
+    with pytest.raises(TorchmocapError, match="not found"):
+        read_truth(tmp_path / "nope.csv")
+
+
+def test_cli_evaluate_writes_the_report(tmp_path, capsys):
+    import cv2
+
+    run, truth_csv, _ = _fake_run(tmp_path)
+    assert cli_evaluate(str(run), str(truth_csv)) == 0
+    od = run / "evaluation"
+    ev = json.loads((od / "evaluation.json").read_text())
+    assert ev["mean_joint_error_mm"] == pytest.approx(10.0, abs=1e-6)
+    assert ev["frames_evaluated"] == 10
+    assert ev["knee_flexion_error_deg"]["mean"] == pytest.approx(2.0, abs=1e-6)
+    assert ev["knee_flexion_error_deg"]["sd"] == pytest.approx(0.0, abs=1e-6)
+    assert ev["knee_adduction_error_deg"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    md = (od / "evaluation.md").read_text()
+    assert "10.0 mm" in md and "joint_errors.png" in md
+    for png in ("joint_errors.png", "knee_flexion_vs_truth.png"):
+        img = cv2.imread(str(od / png))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100, png
+    assert "10.0 mm" in capsys.readouterr().out
+
+
+def test_cli_evaluate_through_main(tmp_path, capsys):
+    from torchmocap.cli import main
+
+    run, truth_csv, _ = _fake_run(tmp_path, offset=(0.0, 0.03, 0.04))
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--run", str(run), "--truth", str(truth_csv), "--out", str(out)]) == 0
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert ev["mean_joint_error_mm"] == pytest.approx(50.0, abs=1e-6)
+    capsys.readouterr()
+    # not a run folder: one line, no traceback
+    assert main(["evaluate", "--run", str(tmp_path / "missing"), "--truth", str(truth_csv)]) != 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "not a run folder" in err and "missing" in err

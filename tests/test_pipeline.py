@@ -1,0 +1,292 @@
+"""End to end through the command line: a small synthetic capture -> ``torchmocap run`` -> every
+run-folder file read back with the project's own readers; the config round trip; bad input to
+``run`` (one clear line on stderr, no traceback); the help texts and ``calib show``.
+
+One capture (4 cameras at 200x150, 6 gait frames) is synthesised per session and tracked once with
+settings that keep the run short; the pipeline runs with one intra-op thread (several times
+faster than two on a loaded 2-core machine, see :func:`torchmocap.utils.torch_threads`).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from torchmocap import names
+from torchmocap.cli import main
+from torchmocap.io.csv import read_angles_csv, read_joint_centers_csv
+from torchmocap.io.mot import read_mot
+from torchmocap.io.trc import read_trc
+from torchmocap.kinematics import LOWER_LIMB_JOINTS
+from torchmocap.utils import torch_threads
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+T = 6
+CAMERAS = 4
+SIZE = (320, 240)
+FAST = ["hull.voxel_size=0.02", "output.overlays=true", "output.overlay_frames=1", "body.num_points=1500",
+        "icp.iterations=8", "icp.first_frame_iterations=20"]
+
+
+def run_cli(argv) -> int:
+    with torch_threads(1):
+        return main([str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory) -> Path:
+    from torchmocap.body import load_repository
+    from torchmocap.cameras import ring_rig
+    from torchmocap.motions import get_motion
+    from torchmocap.synth import subject_with_own_chain, synthesize
+
+    out = tmp_path_factory.mktemp("pipeline") / "capture"
+    subject = subject_with_own_chain(load_repository().model(0).double(), 0.01)
+    with torch_threads(1):
+        synthesize(out, subject, get_motion("gait", T, 30), ring_rig(CAMERAS, size=SIZE), write_masks=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def run_folder(capture) -> Path:
+    out = capture.parent / "run"
+    rc = run_cli(["run", "--capture", capture, "--out", out, *FAST])
+    assert rc == 0
+    return out
+
+
+# ---------------------------------------------------------------------------------- the run folder
+def test_run_writes_every_file(run_folder, capture):
+    out = run_folder
+    # joint centres: T frames x 14 joints, in names.JOINTS order, all tracked
+    jc, times, jn = read_joint_centers_csv(out / "joint_centers.csv")
+    assert jn == list(names.JOINTS)
+    assert jc.shape == (T, names.NUM_JOINTS, 3)
+    assert np.isfinite(jc).all()
+    np.testing.assert_allclose(times, np.arange(T) / 30.0, rtol=0, atol=1e-9)
+
+    # the TRC holds the same points (Y up in the file, read back to Z up), in metres
+    trc = read_trc(out / "joint_centers.trc")
+    assert trc["names"] == list(names.JOINTS)
+    assert trc["rate"] == pytest.approx(30.0)
+    np.testing.assert_allclose(trc["points"], jc, rtol=0, atol=2e-6)  # written with 6 decimals
+
+    # angles: CSV and MOT agree, lower-limb joints, degrees
+    ang, at, an = read_angles_csv(out / "angles.csv")
+    assert an == list(LOWER_LIMB_JOINTS)
+    assert ang.shape == (T, len(LOWER_LIMB_JOINTS), 3) and np.isfinite(ang).all()
+    mot, mt, mn = read_mot(out / "angles.mot")
+    assert mn == an
+    np.testing.assert_allclose(mot, ang, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(mt, at, rtol=0, atol=1e-7)
+    assert np.abs(ang).max() < 180
+
+    # segment poses: (T, 15, 4, 4) rigid transforms, with the selected model's joints at the CSV's
+    with np.load(out / "segment_poses.npz") as z:
+        poses, valid, pt, frames = z["poses"], z["valid"], z["times"], z["frames"]
+        segs = list(z["segments"])
+        model = str(z["model"])
+    assert poses.shape == (T, names.NUM_SEGMENTS, 4, 4)
+    assert valid.shape == (T,) and valid.all()
+    np.testing.assert_array_equal(frames, np.arange(T))
+    np.testing.assert_allclose(pt, times, atol=1e-9)
+    assert segs == list(names.SEGMENTS)
+    R = poses[..., :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(poses[..., 3, :], np.broadcast_to([0, 0, 0, 1], poses[..., 3, :].shape))
+
+    # the report
+    rep = json.loads((out / "report.json").read_text())
+    for key in ("capture", "frames", "times", "cameras", "fps", "silhouette_method", "grid", "model", "valid",
+                "residual_rms_m", "icp_iterations", "joint_mismatch_m", "hull", "silhouette_iou",
+                "silhouette_iou_mean", "warnings", "timings_s", "device", "overlays"):
+        assert key in rep, key
+    assert rep["frames"] == list(range(T)) and rep["valid"] == [True] * T   # frames tracked == T
+    assert rep["cameras"] == [f"cam{c + 1:02d}" for c in range(CAMERAS)]
+    assert rep["silhouette_method"] == "plate"  # the synthetic capture has background plates
+    assert rep["model"]["name"] == model
+    import torch
+
+    from torchmocap.body import load_repository
+
+    body = load_repository().model(int(rep["model"]["selected"])).double()
+    assert body.name == model
+    posed = body.posed_joints(torch.as_tensor(poses)).numpy()
+    # the CSV holds the midpoints of the two segments' predictions of each (possibly refined)
+    # joint, so the repository joints carried by the poses lie near them, not on them (measured
+    # <= 10 mm); 3 cm still catches a mis-ordered joint (neighbours are >= 10 cm apart) or a unit bug
+    assert np.linalg.norm(posed - jc, axis=-1).max() < 0.03
+    assert set(rep["joint_mismatch_m"]) == set(names.JOINTS)
+    assert len(rep["residual_rms_m"]) == T and all(np.isfinite(rep["residual_rms_m"]))
+    for c, v in rep["silhouette_iou_mean"].items():
+        assert v is not None and 0 < v <= 1, c
+
+    md = (out / "report.md").read_text()
+    assert md.startswith("# torchmocap run report")
+    for png in ("residuals", "iou", "joint_mismatch", "joint_trajectories", "knee_angles"):
+        assert f"plots/{png}.png" in md
+        assert cv2.imread(str(out / "plots" / f"{png}.png")) is not None, png
+
+    # one overlay frame: the cameras side by side at the frame's height
+    pngs = sorted((out / "overlays").glob("*.png"))
+    assert len(pngs) == 1 and rep["overlays"] == [f"overlays/{pngs[0].name}"]
+    img = cv2.imread(str(pngs[0]))
+    assert img.shape == (SIZE[1], CAMERAS * SIZE[0], 3)
+
+    # config.yaml is the resolved config with the overrides in it
+    from torchmocap.config import load_config
+
+    cfg = load_config(out / "config.yaml")
+    assert cfg.icp.iterations == 8 and cfg.body.num_points == 1500 and cfg.output.overlay_frames == 1
+
+
+def test_joint_centres_match_the_truth(run_folder, capture):
+    jc, _, jn = read_joint_centers_csv(run_folder / "joint_centers.csv")
+    truth, _, tn = read_joint_centers_csv(capture / "ground_truth.csv")
+    assert tn == jn
+    err_mm = np.linalg.norm(jc - truth, axis=-1) * 1000
+    per_joint = dict(zip(jn, err_mm.mean(0).round(1)))
+    # 4 cameras at 320x240 px, 2 cm voxels, 6 frames, a 1.57 m subject tracked with another
+    # repository body: a coarse hull. Measured 2026-12-13: 80.9 mm mean (the arms are the worst,
+    # the pelvis and legs 15-75 mm). A lost, flipped or mirrored track measured 127-150 mm and
+    # more, so 120 mm separates them; the accuracy of the method is measured by
+    # scripts/benchmark_accuracy.py, not here.
+    assert err_mm.mean() < 120.0, f"mean joint-centre error {err_mm.mean():.1f} mm; per joint {per_joint}"
+
+
+def test_config_round_trip_is_bit_for_bit(run_folder, capture):
+    out2 = capture.parent / "run_again"
+    assert run_cli(["run", run_folder / "config.yaml", "--capture", capture, "--out", out2]) == 0
+    a, ta, na = read_joint_centers_csv(run_folder / "joint_centers.csv")
+    b, tb, nb = read_joint_centers_csv(out2 / "joint_centers.csv")
+    assert na == nb
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ta, tb)
+    assert (run_folder / "config.yaml").read_text() == (out2 / "config.yaml").read_text()
+
+
+# ---------------------------------------------------------------------------------- bad input
+def _fails_with(capsys, argv, *words) -> str:
+    capsys.readouterr()
+    rc = run_cli(argv)
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert "Traceback" not in err
+    lines = [ln for ln in err.strip().splitlines() if ln.strip() and "frame/s" not in ln]
+    assert len(lines) == 1, err
+    for w in words:
+        assert w.lower() in lines[0].lower(), (w, lines[0])
+    return lines[0]
+
+
+def test_missing_capture_folder(tmp_path, capsys):
+    _fails_with(capsys, ["run", "--capture", tmp_path / "nowhere", "--out", tmp_path / "r"], "nowhere", "not")
+    assert not (tmp_path / "r" / "report.json").exists()
+
+
+def test_missing_calibration(capture, tmp_path, capsys):
+    cap = tmp_path / "nocalib"
+    shutil.copytree(capture, cap, ignore=shutil.ignore_patterns("calibration.toml"))
+    _fails_with(capsys, ["run", "--capture", cap, "--out", tmp_path / "r", *FAST], "calibration", str(cap))
+
+
+def test_camera_names_that_do_not_match_the_media(capture, tmp_path, capsys):
+    cap = tmp_path / "renamed"
+    shutil.copytree(capture, cap)
+    (cap / "images" / "cam02").rename(cap / "images" / "side")
+    line = _fails_with(capsys, ["run", "--capture", cap, "--out", tmp_path / "r", *FAST], "side")
+    assert "cam02" in line
+
+
+def test_corrupt_video(capture, tmp_path, capsys):
+    cap = tmp_path / "video_capture"
+    (cap / "videos").mkdir(parents=True)
+    shutil.copy(capture / "calibration.toml", cap / "calibration.toml")
+    for c in range(CAMERAS):
+        name = f"cam{c + 1:02d}"
+        w = cv2.VideoWriter(str(cap / "videos" / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, SIZE)
+        assert w.isOpened()
+        for f in range(3):
+            w.write(cv2.imread(str(capture / "images" / name / f"{f:06d}.png")))
+        w.release()
+    (cap / "videos" / "cam03.avi").write_bytes(bytes(range(256)) * 40)
+    _fails_with(capsys, ["run", "--capture", cap, "--out", tmp_path / "r", *FAST], "cam03")
+
+
+def test_unknown_config_key(capture, tmp_path, capsys):
+    _fails_with(capsys, ["run", "--capture", capture, "--out", tmp_path / "r", "icp.bogus=1"], "icp.bogus")
+    _fails_with(capsys, ["run", "--capture", capture, "--out", tmp_path / "r", "hull.voxel_size=fine"],
+                "hull.voxel_size")
+    assert not (tmp_path / "r" / "report.json").exists()
+
+
+def test_existing_run_is_refused_unless_overwrite(run_folder, capture, capsys):
+    before = (run_folder / "joint_centers.csv").read_bytes()
+    _fails_with(capsys, ["run", "--capture", capture, "--out", run_folder, *FAST], "already", "--overwrite")
+    assert (run_folder / "joint_centers.csv").read_bytes() == before  # untouched
+    # --overwrite replaces it (here with a shorter run: 3 frames, no overlays or plots)
+    assert run_cli(["run", "--capture", capture, "--out", run_folder, "--overwrite", *FAST, "stop=3",
+                    "output.overlays=false", "output.plots=false"]) == 0
+    assert not (run_folder / "overlays").exists() and not (run_folder / "plots").exists()
+    jc, _, _ = read_joint_centers_csv(run_folder / "joint_centers.csv")
+    assert jc.shape == (3, names.NUM_JOINTS, 3)
+    assert json.loads((run_folder / "report.json").read_text())["frames"] == [0, 1, 2]
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="CUDA is available here")
+def test_cuda_requested_without_cuda(capture, tmp_path, capsys):
+    _fails_with(capsys, ["run", "--capture", capture, "--out", tmp_path / "r", "--device", "cuda"],
+                "device", "cuda")
+
+
+def test_two_config_files_are_refused(capture, tmp_path, capsys):
+    _fails_with(capsys, ["run", "a.yaml", "--capture", capture, "--out", tmp_path / "r", "b.yaml"],
+                "a.yaml", "b.yaml", "=")
+
+
+# ---------------------------------------------------------------------------------- help, calib
+@pytest.mark.parametrize("argv", [["--help"], ["demo", "--help"], ["run", "--help"], ["evaluate", "--help"]])
+def test_help(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: torchmocap")
+
+
+def test_run_arguments_in_any_order():
+    from torchmocap.cli import build_parser, split_run_arguments
+
+    p = build_parser()
+    for argv in (["run", "--capture", "C", "--out", "R", "a.b=1", "c=2"],
+                 ["run", "cfg.yaml", "--capture", "C", "--out", "R", "a.b=1", "c=2"],
+                 ["run", "a.b=1", "--capture", "C", "--out", "R", "cfg.yaml", "c=2"]):
+        a, extra = p.parse_known_args(argv)
+        config, ov = split_run_arguments([*a.args, *extra])
+        assert (config, ov) == (("cfg.yaml" if "cfg.yaml" in argv else None), ["a.b=1", "c=2"])
+
+
+def test_calib_show_on_the_qca_file():
+    qca = SHARED_DATA / "pose2sim_demo" / "calibration" / "Calib.qca.txt"
+    if not qca.is_file():
+        pytest.skip("../shared/data/pose2sim_demo (the Qualisys .qca.txt calibration) is absent")
+    r = subprocess.run([sys.executable, "-m", "torchmocap.cli", "calib", "show", str(qca)],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert "4 cameras" in lines[0] and lines[1].split()[0] == "camera"
+    rows = [ln.split() for ln in lines[2:] if ln.strip() and not ln.startswith("warning:")]
+    assert [row[0] for row in rows] == ["cam01", "cam02", "cam03", "cam04"]
+    for row in rows:
+        assert row[1] == "1088x1920"
+        x, y, z, dist = (float(v) for v in row[6:10])
+        assert dist == pytest.approx(np.sqrt(x * x + y * y + z * z), abs=2e-3)
