@@ -14,7 +14,6 @@ down-sampled to at most :data:`IOU_MAX_SIDE` pixels per side for the model-vs-ma
 from __future__ import annotations
 
 import math
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -575,10 +574,8 @@ class Pipeline:
         result = RunResult(out_path, times, jc, res.poses.detach().cpu().double().numpy(), angles, valid, report,
                            model.name)
         if out_path is not None:
-            t0 = time.perf_counter()
             write_run_folder(out_path, result, self.config, capture=capture, model=model, truth=truth,
                              pipeline=self)
-            report["timings_s"]["write"] = time.perf_counter() - t0
         capture.close()
         return result
 
@@ -593,9 +590,10 @@ def cli_run(config: str | None, captures: Sequence[str], out: str, overrides: Se
     pipe = Pipeline(cfg)
     outs = [Path(out)] if len(captures) == 1 else [Path(out) / Path(c).name for c in captures]
     results = []
-    for cap, o in zip(captures, outs):
+    for cap in captures:
         if not Path(cap).is_dir():
-            raise TorchmocapError(f"capture folder not found: {cap}")
+            raise TorchmocapError(f"capture folder not found: {cap} (check --capture)")
+    for cap, o in zip(captures, outs):
         res = pipe.run(cap, o, overwrite=overwrite)
         results.append(res)
         from .outputs import print_summary
