@@ -438,3 +438,51 @@ def test_fit_phenotype_reaches_a_stature_and_volume(repo):
     mesh = trimesh.Trimesh(m.vertices.double().numpy(), m.faces.numpy(), process=False)
     assert mesh.extents[2] == pytest.approx(target_s, rel=0.01)
     assert mesh.volume == pytest.approx(target_v, rel=0.03)
+
+
+@pytest.mark.parametrize("i", [0, 37, 64, 119])
+def test_select_from_a_carved_hull(repo, i):
+    """Carve the visual hull of a posed repository model from 8 rendered views, then select.
+
+    The hull is a superset of the body (phantom volume between the legs and arms, voxel
+    quantisation), so its volume is divided by the pipeline's default ``hull_volume_factor``
+    before matching; the model itself or one of its grid neighbours must come back.
+    """
+    from torchmocap.cameras import ring_rig
+    from torchmocap.config import BodyConfig
+    from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, hull_stats
+    from torchmocap.render import render_masks
+    from torchmocap.utils import torch_threads
+
+    m = repo.model(i, dtype=torch.float64)
+    # standing (the hull's top is then the stature), arms moved by LBS
+    rots = random_local_rotations((), seed=i, angle=0.4)
+    arms = [names.SEGMENT_INDEX[f"{side}_{seg}"] for side in ("left", "right")
+            for seg in ("upper_arm", "forearm", "hand")]
+    rots[[s for s in range(names.NUM_SEGMENTS) if s not in arms]] = torch.eye(3, dtype=torch.float64)
+    T = m.forward_kinematics(rots, torch.zeros(3, dtype=torch.float64))
+    v = m.pose_lbs(T)
+    rig = ring_rig(8, radius=4.0, height=1.6, target_height=0.9, size=(480, 360))
+    with torch_threads(1):
+        masks = render_masks(v.float(), m.faces, rig.to(dtype=torch.float32))[None]
+        lo = (v.min(0).values - 0.1).tolist()
+        hi = (v.max(0).values + 0.1).tolist()
+        lo[2] = 0.0
+        carved = carve_coarse_to_fine(masks, rig, VoxelGrid.from_bounds(lo, hi, 0.01), min_views=2)
+    st = hull_stats(carved)
+    assert bool(st.valid[0])
+    volume = float(st.volume[0]) / BodyConfig().hull_volume_factor
+    assert float(st.volume[0]) >= 0.95 * float(trimesh.Trimesh(v.numpy(), m.faces.numpy()).volume)
+    idx, _ = repo.select(float(st.top[0]), volume, sex=m.sex)
+    # Stature and volume cannot tell weight from muscle (one step more muscle and one step less
+    # weight give nearly the same volume), so the selected model must lie within one grid step
+    # on every axis (height, weight, muscle) of the source; measured: 3 of the 4 return the
+    # source or a one-axis neighbour, model 64 returns 62 (+1 muscle, -1 weight).
+    P, n = repo.phenotype, repo.phenotype_names
+    k = int(idx[0])
+    assert repo.sex[k] == m.sex
+    for axis in ("height", "weight", "muscle"):
+        a = n.index(axis)
+        values = np.unique(P[repo.sex == m.sex, a])
+        step = np.abs(np.searchsorted(values, P[k, a] - 1e-9) - np.searchsorted(values, P[i, a] - 1e-9))
+        assert step <= 1, (i, k, axis, float(st.top[0]), float(st.volume[0]))

@@ -81,9 +81,11 @@ class BodyConfig:
     min_skin_weight: float = 0.8
     """ICP model points come only from faces whose vertices all weigh at least this on their own
     segment (0 = the whole surface); skin that blends between segments is left to the soft joints."""
-    hull_volume_factor: float = 1.0
-    """The hull's volume is divided by this before matching it to model volumes (a visual hull
-    over-estimates the body, more with fewer cameras and coarser voxels)."""
+    hull_volume_factor: float = 1.15
+    """The hull's volume is divided by this before matching it to model volumes. A visual hull
+    over-estimates the body, more with fewer cameras and coarser voxels: 8 ring cameras and 1 cm
+    voxels gave 1.12-1.20 on standing repository bodies (tests/test_body.py); the 4-camera
+    Pose2Sim demo uses 1.3."""
 
 
 @dataclass

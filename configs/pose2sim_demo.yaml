@@ -1,0 +1,19 @@
+# The Pose2Sim demo capture (../shared/data/pose2sim_demo): 4 portrait cameras, no background
+# plate, a second person in the background, a subject balancing on a treadmill.
+# torchmocap run configs/pose2sim_demo.yaml --capture ../shared/data/pose2sim_demo --out runs/p2s
+device: cpu
+batch_size: 8
+silhouettes:
+  method: mediapipe
+hull:
+  voxel_size: 0.02
+  min_views: 4
+body:
+  num_points: 3000
+  hull_volume_factor: 1.3   # a 4-view hull holds phantom volume; 1.3 gave the best IoU of 1.0/1.3/1.6
+icp:
+  init: hypotheses
+output:
+  overlays: true
+  overlay_frames: 3
+  overlay_video: true

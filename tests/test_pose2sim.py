@@ -1,0 +1,169 @@
+"""Real footage end to end: the Pose2Sim demo capture, and the landmark first-frame start.
+
+The end-to-end test needs ``../shared/data/pose2sim_demo`` and the mediapipe extra; it skips
+cleanly without either. The landmark tests are pure tensor code on a synthetic ring of cameras.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import roma
+import torch
+
+from torchmocap import init_pose as IP
+from torchmocap import names
+from torchmocap.cameras import ring_rig
+
+F64 = torch.float64
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "pose2sim_demo"
+CONFIG = ROOT / "configs" / "pose2sim_demo.yaml"
+
+
+def _landmarks_3d(seed: int = 0) -> torch.Tensor:
+    """33 BlazePose-like 3D points of a person facing +x (left = +y), with a nose in front."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(33, 3, generator=g, dtype=F64) * 0.05 + torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    side = {"left": 1.0, "right": -1.0}
+    spec = {"shoulder": (0.0, 0.19, 1.40), "elbow": (0.02, 0.30, 1.15), "wrist": (0.10, 0.35, 0.92),
+            "hip": (0.0, 0.11, 0.90), "knee": (0.05, 0.13, 0.50), "ankle": (0.0, 0.14, 0.08),
+            "ear": (-0.02, 0.08, 1.60)}
+    for part, (x, y, z) in spec.items():
+        for s, sg in side.items():
+            X[IP.LM[f"{s}_{part}"]] = torch.tensor([x, sg * y, z], dtype=F64)
+    X[IP.LM["nose"]] = torch.tensor([0.10, 0.0, 1.58], dtype=F64)
+    return X
+
+
+def _swap_image_labels(px: torch.Tensor) -> torch.Tensor:
+    return px[torch.as_tensor(IP._SWAP)]
+
+
+def test_triangulation_recovers_points_and_undoes_label_swaps():
+    rig = ring_rig(4, radius=3.0, height=1.5, size=(640, 480), fov_deg=60.0)
+    X = _landmarks_3d()
+    px, _ = rig.project(X)  # (C, 33, 2)
+    vis = torch.ones(4, 33, dtype=F64)
+    # cameras 1 and 3 label left/right the other way, as BlazePose does on some back views
+    px_obs = px.clone()
+    px_obs[1] = _swap_image_labels(px[1])
+    px_obs[3] = _swap_image_labels(px[3])
+    Y, err, swapped = IP.triangulate_landmarks(px_obs, vis, rig)
+    assert swapped.tolist() == [False, True, False, True]
+    torch.testing.assert_close(Y, X, atol=1e-6, rtol=0)
+    assert float(err.max()) < 1e-4
+
+
+def test_triangulation_settles_the_global_mirror_with_the_nose():
+    rig = ring_rig(4, radius=3.0, height=1.5, size=(640, 480), fov_deg=60.0)
+    X = _landmarks_3d(1)
+    px, _ = rig.project(X)
+    px_all = torch.stack([_swap_image_labels(p) for p in px])  # every view swapped
+    Y, _, swapped = IP.triangulate_landmarks(px_all, torch.ones(4, 33, dtype=F64), rig)
+    assert swapped.all()
+    torch.testing.assert_close(Y, X, atol=1e-6, rtol=0)
+
+
+def test_triangulation_needs_two_views():
+    rig = ring_rig(4, size=(640, 480))
+    px, _ = rig.project(_landmarks_3d())
+    vis = torch.zeros(4, 33, dtype=F64)
+    vis[0] = 1
+    from torchmocap.errors import TorchmocapError
+
+    with pytest.raises(TorchmocapError, match="1 camera"):
+        IP.triangulate_landmarks(px, vis, rig)
+
+
+def _rest_joints() -> torch.Tensor:
+    from torchmocap.icp import procedural_body
+
+    return procedural_body(dtype=F64).joints
+
+
+def test_poses_from_joints_inverts_a_rigid_motion():
+    """Joints of the rest body moved rigidly as a whole: every segment gets that motion."""
+    rest = _rest_joints()
+    R = roma.rotvec_to_rotmat(torch.tensor([0.1, -0.2, 2.0], dtype=F64))
+    t = torch.tensor([0.4, -1.2, 0.05], dtype=F64)
+    moved = rest @ R.T + t
+    P = IP.poses_from_joints(rest, moved)
+    T = torch.eye(4, dtype=F64)
+    T[:3, :3], T[:3, 3] = R, t
+    torch.testing.assert_close(P, T.expand(names.NUM_SEGMENTS, 4, 4), atol=1e-9, rtol=0)
+
+
+def test_poses_from_joints_bends_a_knee():
+    """A knee flexed by 60° (shank and foot about the knee): the shank pose carries the joints."""
+    rest = _rest_joints()
+    J = names.JOINT_INDEX
+    knee, ankle = rest[J["left_knee"]], rest[J["left_ankle"]]
+    Rk = roma.rotvec_to_rotmat(torch.tensor([0.0, math.radians(60), 0.0], dtype=F64))
+    target = rest.clone()
+    target[J["left_ankle"]] = knee + Rk @ (ankle - knee)
+    P = IP.poses_from_joints(rest, target)
+    shank = P[names.SEGMENT_INDEX["left_shank"]]
+    moved = rest @ shank[:3, :3].T + shank[:3, 3]
+    torch.testing.assert_close(moved[J["left_knee"]], target[J["left_knee"]], atol=1e-9, rtol=0)
+    torch.testing.assert_close(moved[J["left_ankle"]], target[J["left_ankle"]], atol=1e-9, rtol=0)
+    thigh = P[names.SEGMENT_INDEX["left_thigh"]]
+    torch.testing.assert_close(thigh, torch.eye(4, dtype=F64), atol=1e-9, rtol=0)
+
+
+def test_joints_from_landmarks_keeps_the_limb_landmarks():
+    rest = _rest_joints()
+    X = _landmarks_3d()
+    J = IP.joints_from_landmarks(X, rest)
+    for n in ("left_knee", "right_wrist", "left_hip"):
+        torch.testing.assert_close(J[names.JOINT_INDEX[n]], X[IP.LM[n]])
+    # the lumbar joint lies on the segment from the hips' midpoint to the neck
+    hip = 0.5 * (X[IP.LM["left_hip"]] + X[IP.LM["right_hip"]])
+    a, b = J[names.JOINT_INDEX["lumbar"]] - hip, J[names.JOINT_INDEX["neck"]] - hip
+    assert float(torch.linalg.cross(a, b).norm()) < 1e-9 and 0 < float(a @ b) < float(b @ b)
+
+
+# ------------------------------------------------------------------------------ real footage
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 9 open: the rest-pose start lands in a tangled pose on this "
+                   "capture; measured IoU 0.717/0.760/0.717/0.735 against the 0.80 bar (docs/pose2sim_demo.md)")
+def test_pose2sim_demo_end_to_end(tmp_path):
+    """10 frames of the real capture through the whole pipeline: no lost frame, IoU >= 0.80."""
+    if not DATA.is_dir():
+        pytest.skip("../shared/data/pose2sim_demo is absent")
+    try:
+        import mediapipe  # noqa: F401
+        from mediapipe.python.solutions import pose  # noqa: F401
+    except Exception:  # ImportError, or a broken cv2/protobuf beside it
+        pytest.skip("the mediapipe extra is not importable")
+    import numpy as np
+
+    from torchmocap.config import load_config
+    from torchmocap.pipeline import Pipeline
+
+    cfg = load_config(CONFIG, ["stop=10", "hull.voxel_size=0.025", "hull.coarse_frames=3",
+                               "output.overlays=false", "output.overlay_video=false", "output.plots=false"])
+    res = Pipeline(cfg, progress=False).run(DATA, tmp_path / "run")
+    assert res.valid.all(), f"frames lost: {np.nonzero(~res.valid)[0].tolist()}"
+    iou = res.report["silhouette_iou_mean"]
+    assert set(iou) == {"cam01", "cam02", "cam03", "cam04"}
+    low = {c: round(v, 3) for c, v in iou.items() if not v >= 0.80}
+    assert not low, f"silhouette IoU below 0.80: {low} (all: {iou})"
+
+
+def test_start_poses_smoothing_keeps_a_uniform_motion():
+    """Landmarks translating at constant speed: the order-2 filter leaves them unchanged, so every
+    frame's pose is the rest pose moved by that frame's offset."""
+    rest = _rest_joints()
+    X = _landmarks_3d()
+    T = 12
+    v = torch.tensor([0.01, -0.02, 0.005], dtype=F64)
+    seq = torch.stack([X + t * v for t in range(T)])
+    P = IP.start_poses(seq, rest, smooth_window=9)
+    assert P.shape == (T, names.NUM_SEGMENTS, 4, 4)
+    P0 = IP.poses_from_joints(rest, IP.joints_from_landmarks(X, rest))
+    for t in (0, 5, 11):
+        expect = P0.clone()
+        expect[:, :3, 3] += t * v
+        torch.testing.assert_close(P[t], expect, atol=1e-9, rtol=0)

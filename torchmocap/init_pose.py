@@ -1,0 +1,269 @@
+"""First-frame initialisation from 2D body landmarks seen by several cameras.
+
+A subject who does not walk gives no heading, and a rest-pose model started from a yaw
+hypothesis falls into local minima on a real 4-view hull (the Pose2Sim demo: residual RMS
+31-38 mm and silhouette IoU 0.62-0.73 for every one of 16 yaws). The person detector that
+makes the silhouettes (MediaPipe BlazePose) also returns 33 landmarks per image; triangulated
+across the calibrated cameras they give the joints of the first frame, and from them one rigid
+pose per segment, a start close enough for the articulated ICP.
+
+Functions:
+    :func:`detect_landmarks` (needs the mediapipe extra), :func:`triangulate_landmarks`,
+    :func:`joints_from_landmarks` and :func:`poses_from_joints` (pure tensor code).
+
+BlazePose labels left and right from the image, and it swaps them on some back views. The
+triangulation tries every per-camera labelling and keeps the most consistent one; the global
+mirror ambiguity that remains (all cameras swapped is as consistent) is settled by the nose,
+which has no side: the subject's left is ``up × forward`` with forward from the ears to the nose.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import roma
+import torch
+
+from . import names
+from .cameras import CameraRig
+from .errors import TorchmocapError, check_shape
+
+#: BlazePose landmark indices used here.
+LM = {
+    "nose": 0, "left_ear": 7, "right_ear": 8,
+    "left_shoulder": 11, "right_shoulder": 12, "left_elbow": 13, "right_elbow": 14,
+    "left_wrist": 15, "right_wrist": 16, "left_hip": 23, "right_hip": 24,
+    "left_knee": 25, "right_knee": 26, "left_ankle": 27, "right_ankle": 28,
+}
+#: Pairs of BlazePose indices exchanged by a left/right swap (all 33 landmarks).
+_SWAP = np.array([0, 4, 5, 6, 1, 2, 3, 8, 7, 10, 9, 12, 11, 14, 13, 16, 15, 18, 17, 20, 19, 22, 21,
+                  24, 23, 26, 25, 28, 27, 30, 29, 32, 31])
+
+
+def detect_landmarks(frames: torch.Tensor, sizes: torch.Tensor, model_complexity: int = 1):
+    """BlazePose landmarks of one frame in every camera.
+
+    Args:
+        frames: (C, 3, H, W) uint8 RGB, camera ``c`` in ``[:, :h_c, :w_c]`` (capture padding).
+        sizes: (C, 2) (width, height) of each camera's image.
+
+    Returns:
+        pixels (C, 33, 2) float64 and visibility (C, 33) float64 in [0, 1] (0 where no person
+        was found).
+    """
+    from .silhouettes import _import_mediapipe
+
+    check_shape(frames, ["C", "3", "H", "W"], "frames")
+    mp_pose = _import_mediapipe()
+    C = frames.shape[0]
+    px = np.zeros((C, 33, 2))
+    vis = np.zeros((C, 33))
+    with mp_pose.Pose(static_image_mode=True, model_complexity=model_complexity) as pose:
+        for c in range(C):
+            w, h = int(sizes[c, 0]), int(sizes[c, 1])
+            img = frames[c, :, :h, :w].permute(1, 2, 0).contiguous().cpu().numpy()
+            res = pose.process(img)
+            if res.pose_landmarks is None:
+                continue
+            for k, lm in enumerate(res.pose_landmarks.landmark):
+                px[c, k] = (lm.x * w - 0.5, lm.y * h - 0.5)
+                vis[c, k] = lm.visibility
+    return torch.from_numpy(px), torch.from_numpy(vis)
+
+
+def _triangulate(origins, dirs, weights):
+    """Least-squares ray intersection. origins (C, 3), dirs (C, N, 3), weights (C, N) -> (N, 3)."""
+    eye = torch.eye(3, dtype=dirs.dtype, device=dirs.device)
+    P = eye - dirs[..., :, None] * dirs[..., None, :]  # (C, N, 3, 3)
+    A = (weights[..., None, None] * P).sum(0)
+    b = (weights[..., None, None] * P @ origins[:, None, :, None]).sum(0)[..., 0]
+    A = A + 1e-9 * eye
+    return torch.linalg.solve(A, b)
+
+
+def triangulate_landmarks(pixels: torch.Tensor, visibility: torch.Tensor, rig: CameraRig,
+                          min_visibility: float = 0.5):
+    """3D landmarks from several views, with the left/right labelling of each view checked.
+
+    Args:
+        pixels: (C, 33, 2) BlazePose pixels per camera.
+        visibility: (C, 33) in [0, 1].
+        rig: the C cameras.
+        min_visibility: views below this do not vote for a landmark.
+
+    Returns:
+        points (33, 3) world metres, reprojection error (33,) pixels (RMS over the voting views),
+        and swapped (C,) bool: the views whose left/right labels were exchanged.
+
+    Raises:
+        TorchmocapError: fewer than two cameras found the person.
+    """
+    check_shape(pixels, [str(len(rig)), "33", "2"], "pixels")
+    rig = rig.to(pixels.device, torch.float64)
+    pixels = pixels.double()
+    visibility = visibility.double()
+    found = visibility.amax(1) > 0
+    if int(found.sum()) < 2:
+        raise TorchmocapError(f"first-frame landmarks: the person was found in {int(found.sum())} camera(s), need 2")
+    C = len(rig)
+    origins, _ = rig.pixel_to_ray(pixels[:, :1])
+    best = None
+    for combo in itertools.product([False, True], repeat=C - 1):
+        sw = (False,) + combo
+        px = torch.stack([pixels[c, _SWAP] if sw[c] else pixels[c] for c in range(C)])
+        vs = torch.stack([visibility[c, _SWAP] if sw[c] else visibility[c] for c in range(C)])
+        w = torch.where(vs >= min_visibility, vs, torch.zeros_like(vs))
+        _, d = rig.pixel_to_ray(px)
+        X = _triangulate(origins, d, w)
+        uv, _ = rig.project(X)
+        e2 = ((uv - px) ** 2).sum(-1)
+        err = float((w * e2).sum() / w.sum().clamp(min=1e-9))
+        if best is None or err < best[0]:
+            rms = torch.sqrt((w * e2).sum(0) / w.sum(0).clamp(min=1e-9))
+            best = (err, X, rms, torch.tensor(sw))
+    _, X, rms, sw = best
+    # settle the global mirror with the nose: the subject's left is up x forward
+    fwd = X[LM["nose"]] - 0.5 * (X[LM["left_ear"]] + X[LM["right_ear"]])
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=X.dtype)
+    left = torch.linalg.cross(up, fwd)
+    lr = (X[LM["left_hip"]] - X[LM["right_hip"]]) + (X[LM["left_shoulder"]] - X[LM["right_shoulder"]])
+    if float(lr @ left) < 0:
+        X, rms, sw = X[_SWAP], rms[_SWAP], ~sw
+    return X, rms, sw
+
+
+def joints_from_landmarks(points: torch.Tensor, rest_joints: torch.Tensor) -> torch.Tensor:
+    """The 14 joints of :data:`torchmocap.names.JOINTS` from 3D BlazePose landmarks.
+
+    Limb joints are the landmarks themselves; the neck is the shoulders' midpoint raised, and
+    the lumbar joint is placed between the hips and the neck, both in the rest model's proportions.
+
+    Args:
+        points: (33, 3) triangulated landmarks.
+        rest_joints: (J, 3) the model's rest joints (for the trunk proportions).
+
+    Returns:
+        (J, 3) joints, dtype of ``points``.
+    """
+    J = {n: i for i, n in enumerate(names.JOINTS)}
+    r = rest_joints.to(points)
+    out = torch.zeros(len(names.JOINTS), 3, dtype=points.dtype, device=points.device)
+    for n in ("left_shoulder", "left_elbow", "left_wrist", "right_shoulder", "right_elbow", "right_wrist",
+              "left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"):
+        out[J[n]] = points[LM[n]]
+    sh_r = 0.5 * (r[J["left_shoulder"]] + r[J["right_shoulder"]])
+    hip_r = 0.5 * (r[J["left_hip"]] + r[J["right_hip"]])
+    sh = 0.5 * (out[J["left_shoulder"]] + out[J["right_shoulder"]])
+    hip = 0.5 * (out[J["left_hip"]] + out[J["right_hip"]])
+    up = torch.nn.functional.normalize(sh - hip, dim=0)
+    out[J["neck"]] = sh + up * (r[J["neck"]] - sh_r).norm()
+    frac = float((r[J["lumbar"]] - hip_r).norm() / (r[J["neck"]] - hip_r).norm())
+    out[J["lumbar"]] = hip + frac * (out[J["neck"]] - hip)
+    return out
+
+
+def _kabsch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(4, 4) rigid transform moving points a (N, 3) onto b (N, 3) in least squares."""
+    ca, cb = a.mean(0), b.mean(0)
+    U, _, Vt = torch.linalg.svd((a - ca).T @ (b - cb))
+    d = torch.sign(torch.linalg.det(Vt.T @ U.T))
+    D = torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d]))
+    R = Vt.T @ D @ U.T
+    T = torch.eye(4, dtype=a.dtype, device=a.device)
+    T[:3, :3], T[:3, 3] = R, cb - R @ ca
+    return T
+
+
+def _align(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(3, 3) smallest rotation turning direction u onto direction v."""
+    u = torch.nn.functional.normalize(u, dim=0)
+    v = torch.nn.functional.normalize(v, dim=0)
+    ax = torch.linalg.cross(u, v)
+    s, c = ax.norm(), torch.clamp(u @ v, -1.0, 1.0)
+    if float(s) < 1e-9:
+        if float(c) > 0:
+            return torch.eye(3, dtype=u.dtype, device=u.device)
+        # half turn about any axis normal to u
+        p = torch.linalg.cross(u, torch.tensor([1.0, 0.0, 0.0], dtype=u.dtype, device=u.device))
+        if float(p.norm()) < 1e-6:
+            p = torch.linalg.cross(u, torch.tensor([0.0, 1.0, 0.0], dtype=u.dtype, device=u.device))
+        ax, ang = torch.nn.functional.normalize(p, dim=0), math.pi
+    else:
+        ax, ang = ax / s, float(torch.atan2(s, c))
+    return roma.rotvec_to_rotmat(ax * ang)
+
+
+def poses_from_joints(rest_joints: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+    """One rigid world-from-rest pose per segment that moves the rest joints near ``joints``.
+
+    Pelvis and trunk: Kabsch on their hips, shoulders and the other end's midpoint. Each limb
+    segment: its parent's rotation, then the smallest rotation that turns the bone (proximal to
+    distal joint) onto the observed bone, anchored at the observed proximal joint. Head, hands
+    and feet (no distal joint) follow their parent's rotation.
+
+    Args:
+        rest_joints: (J, 3) rest joints.
+        joints: (J, 3) observed joints (e.g. :func:`joints_from_landmarks`).
+
+    Returns:
+        (S, 4, 4) poses, dtype of ``joints``.
+    """
+    check_shape(joints, [str(len(names.JOINTS)), "3"], "joints")
+    J = {n: i for i, n in enumerate(names.JOINTS)}
+    r = rest_joints.to(joints)
+    S = names.NUM_SEGMENTS
+    poses = torch.eye(4, dtype=joints.dtype, device=joints.device).repeat(S, 1, 1)
+    mid = lambda x, a, b: 0.5 * (x[J[a]] + x[J[b]])  # noqa: E731
+    pel = ["left_hip", "right_hip"]
+    tr = ["left_shoulder", "right_shoulder"]
+    a = torch.stack([r[J[n]] for n in pel] + [mid(r, *tr)])
+    b = torch.stack([joints[J[n]] for n in pel] + [mid(joints, *tr)])
+    poses[names.SEGMENT_INDEX["pelvis"]] = _kabsch(a, b)
+    a = torch.stack([r[J[n]] for n in tr] + [mid(r, *pel), r[J["neck"]]])
+    b = torch.stack([joints[J[n]] for n in tr] + [mid(joints, *pel), joints[J["neck"]]])
+    poses[names.SEGMENT_INDEX["trunk"]] = _kabsch(a, b)
+    # distal joint of each segment (the joint whose proximal segment it is), if any
+    distal = {p: j for j, (p, c) in enumerate(names.JOINT_PAIRS)}
+    for s in sorted(range(1, S), key=lambda s: names.SEGMENT_DEPTH[s]):
+        if s == names.SEGMENT_INDEX["trunk"]:
+            continue
+        par = names.SEGMENT_PARENT[s]
+        jp = names.SEGMENT_JOINT[s]
+        Rp = poses[par, :3, :3]
+        R = Rp
+        jd = distal.get(s)
+        if jd is not None:
+            R = _align(Rp @ (r[jd] - r[jp]), joints[jd] - joints[jp]) @ Rp
+        anchor = joints[jp] if s != names.SEGMENT_INDEX["head"] else poses[par, :3, :3] @ r[jp] + poses[par, :3, 3]
+        poses[s, :3, :3] = R
+        poses[s, :3, 3] = anchor - R @ r[jp]
+    return poses
+
+
+def start_poses(points: torch.Tensor, rest_joints: torch.Tensor, smooth_window: int = 9) -> torch.Tensor:
+    """Per-frame start poses from a sequence of triangulated landmarks.
+
+    The landmarks are smoothed in time first (Savitzky–Golay, order 2, ``smooth_window`` frames;
+    ``scipy.signal.savgol_filter``; 0 or 1 disables it, and it is skipped for sequences shorter
+    than the window).
+
+    Args:
+        points: (T, 33, 3) landmarks from :func:`triangulate_landmarks`, one row per frame.
+        rest_joints: (J, 3) the model's rest joints.
+        smooth_window: odd window length in frames.
+
+    Returns:
+        (T, S, 4, 4) poses, dtype and device of ``points``.
+    """
+    check_shape(points, ["T", "33", "3"], "points")
+    X = points
+    if smooth_window > 1 and points.shape[0] >= smooth_window:
+        if smooth_window % 2 == 0:
+            raise TorchmocapError(f"start_poses: smooth_window must be odd, got {smooth_window}")
+        from scipy.signal import savgol_filter
+
+        X = torch.from_numpy(savgol_filter(points.detach().cpu().double().numpy(), smooth_window, 2, axis=0))
+        X = X.to(points)
+    return torch.stack([poses_from_joints(rest_joints, joints_from_landmarks(X[t], rest_joints))
+                        for t in range(X.shape[0])])
