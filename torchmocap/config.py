@@ -144,7 +144,9 @@ class OutputConfig:
     overlay_frames: int = 3
     """Number of frames with overlays."""
     overlay_video: bool = False
-    """Also write an overlay video of the first camera."""
+    """Also write an overlay video (all cameras tiled, every tracked frame)."""
+    overlay_video_max_side: int = 540
+    """The video's camera tiles are rendered at most this many pixels on their longer side."""
     plots: bool = True
     """Write PNG plots and report.md."""
 

@@ -116,17 +116,23 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
     written: list[Path] = []
     cap_frames = result.report["frames"]
 
-    def tile(f: int) -> np.ndarray:
+    def tile(f: int, max_side: int | None = None) -> np.ndarray:
         img = capture.read_frames([cap_frames[f]])[0]  # (C, 3, H, W)
         verts = model.pose_rigid(torch.as_tensor(result.poses[f], dtype=model.vertices.dtype,
                                                  device=model.vertices.device)).cpu().double()
-        jpx, jz = rig.project(torch.as_tensor(result.joint_centers[f]))
-        inview = rig.in_view(jpx, jz).numpy()
+        r = rig
+        if max_side is not None and int(rig.sizes.max()) > max_side:
+            r = rig.with_sizes(torch.div(rig.sizes * max_side, rig.sizes.max(), rounding_mode="floor"))
+        jpx, jz = r.project(torch.as_tensor(result.joint_centers[f]))
+        inview = r.in_view(jpx, jz).numpy()
         tiles = []
-        for c in range(len(rig)):
-            w, h = int(rig.sizes[c, 0]), int(rig.sizes[c, 1])
-            mask = render_masks(verts, faces, rig.select([c]))[0].numpy()
-            rgb = img[c].permute(1, 2, 0).numpy()[:h, :w]
+        for c in range(len(r)):
+            w, h = int(r.sizes[c, 0]), int(r.sizes[c, 1])
+            mask = render_masks(verts.float(), faces, r.select([c]).to(dtype=torch.float32), cull_backfaces=True)[0].numpy()
+            W0, H0 = int(rig.sizes[c, 0]), int(rig.sizes[c, 1])
+            rgb = img[c].permute(1, 2, 0).numpy()[:H0, :W0]
+            if (w, h) != (W0, H0):
+                rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
             t = draw_overlay(np.ascontiguousarray(rgb), mask, jpx[c].numpy(), inview[c])
             cv2.putText(t, capture.cameras[c], (10, 30), cv2.FONT_HERSHEY_SIMPLEX, max(0.6, h / 800),
                         (255, 255, 255), 2, cv2.LINE_AA)
@@ -148,7 +154,7 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
         p = odir / "overlay.mp4"
         writer = None
         for f in valid_idx:
-            m = tile(int(f))
+            m = tile(int(f), max_side=cfg.overlay_video_max_side)
             if writer is None:
                 writer = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"mp4v"), float(capture.fps),
                                          (m.shape[1], m.shape[0]))
