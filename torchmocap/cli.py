@@ -67,6 +67,13 @@ def _cmd_calib_show(a: argparse.Namespace) -> int:
     return cli_calib_show(a.input)
 
 
+def _cmd_compare(a: argparse.Namespace) -> int:
+    from .compare import cli_compare
+
+    return cli_compare(a.run, a.reference, a.map, a.out, offset_s=a.offset, max_offset_s=a.max_offset,
+                       align_space=a.align)
+
+
 def _cmd_angles(a: argparse.Namespace) -> int:
     from .kinematics import cli_angles
 
@@ -119,6 +126,17 @@ def build_parser() -> argparse.ArgumentParser:
     cs = csub.add_parser("show", help="print one row per camera with validity warnings")
     cs.add_argument("input")
     cs.set_defaults(func=_cmd_calib_show)
+
+    cp = sub.add_parser("compare", help="line a run up with a marker-based C3D: sync, error table, Bland-Altman")
+    cp.add_argument("--run", required=True, help="run folder")
+    cp.add_argument("--reference", required=True, help="marker-based C3D (Plug-in Gait labels by default)")
+    cp.add_argument("--map", default=None, help="YAML joint map (joint_centers:, angles:, sync:)")
+    cp.add_argument("--out", default=None, help="output folder (default RUN/compare)")
+    cp.add_argument("--offset", type=float, default=None, help="known time offset in s (skips the sync)")
+    cp.add_argument("--max-offset", type=float, default=None, help="largest offset searched, s")
+    cp.add_argument("--align", choices=["none", "rigid"], default="none",
+                    help="rigidly register the run's joint centres onto the reference first")
+    cp.set_defaults(func=_cmd_compare)
 
     an = sub.add_parser("angles", help="joint angles from a C3D holding Plug-in Gait segment frames")
     an.add_argument("c3d")
