@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -99,7 +98,7 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
     """Overlay PNGs (one per overlay frame, all cameras tiled) and optionally an overlay video."""
     import cv2
 
-    from .render import render_masks
+    from .render import camera_silhouette
 
     cfg = pipeline.config.output
     T = len(result.times)
@@ -128,7 +127,7 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
         tiles = []
         for c in range(len(r)):
             w, h = int(r.sizes[c, 0]), int(r.sizes[c, 1])
-            mask = render_masks(verts.float(), faces, r.select([c]).to(dtype=torch.float32), cull_backfaces=True)[0].numpy()
+            mask = camera_silhouette(verts, faces, r.select([c])).numpy()
             W0, H0 = int(rig.sizes[c, 0]), int(rig.sizes[c, 1])
             rgb = img[c].permute(1, 2, 0).numpy()[:H0, :W0]
             if (w, h) != (W0, H0):
@@ -215,7 +214,6 @@ def write_report_md(out: Path, result) -> Path:
     plot_series(pdir / "iou.png", t, iou, "IoU", "model vs observed silhouette IoU per camera", valid)
     mm = {j: 1000 * np.asarray(v, dtype=float) for j, v in rep["joint_mismatch_m"].items()}
     plot_series(pdir / "joint_mismatch.png", t, mm, "mm", "soft-joint mismatch per joint", valid)
-    truth = None
     ev = rep.get("evaluation")
     plot_joint_trajectories(pdir / "joint_trajectories.png", t, result.joint_centers)
     if result.angles:

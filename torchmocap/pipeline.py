@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from . import names
 from .cameras import CameraRig
-from .config import RunConfig, load_config, save_config
+from .config import RunConfig, load_config
 from .errors import ConfigError, TorchmocapError
 
 #: Silhouettes are kept for the IoU check at most this many pixels on their longer side.
@@ -486,7 +486,7 @@ class Pipeline:
     def silhouette_iou(self, model, poses: torch.Tensor, hulls: HullSequence, rig: CameraRig,
                        valid: np.ndarray) -> np.ndarray:
         """IoU (T, C) between the posed model's silhouette and the observed (down-sampled) mask."""
-        from .render import render_masks
+        from .render import camera_silhouette
         from .silhouettes import mask_iou
 
         if hulls.masks_small is None:
@@ -502,7 +502,7 @@ class Pipeline:
             for f in range(T):
                 if not valid[f]:
                     continue
-                m = render_masks(verts[f], faces, cam, cull_backfaces=True)[0]
+                m = camera_silhouette(verts[f], faces, cam)
                 obs = hulls.masks_small[f, c, :h, :w]
                 out[f, c] = float(mask_iou(m[None], obs[None])[0])
         return out

@@ -240,6 +240,20 @@ def render_masks(
     return rasterize(vertices, faces, rig, near, cull_backfaces).mask
 
 
+def camera_silhouette(vertices: torch.Tensor, faces: torch.Tensor, camera: CameraRig) -> torch.Tensor:
+    """The silhouette of a closed, outward-wound mesh in one camera, rasterised in float32.
+
+    Args:
+        vertices: (V, 3) world vertices.
+        faces: (F, 3) vertex indices, counter-clockwise seen from outside (back faces are culled).
+        camera: a one-camera rig.
+
+    Returns:
+        (H, W) bool mask.
+    """
+    return render_masks(vertices.float(), faces, camera.to(dtype=torch.float32), cull_backfaces=True)[0]
+
+
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals.
 
