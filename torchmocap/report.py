@@ -48,8 +48,9 @@ def plot_series(path: Path, times: np.ndarray, series: Mapping[str, np.ndarray],
     for name, y in series.items():
         ax.plot(times, np.asarray(y, dtype=float), label=name, lw=1.3)
     if valid is not None and (~valid).any():
+        half = 0.5 * (float(np.median(np.diff(times))) if len(times) > 1 else 1.0)  # half a frame, seconds
         for t in times[~valid]:
-            ax.axvspan(t - 0.5 / max(len(times), 1), t + 0.5 / max(len(times), 1), color="red", alpha=0.15, lw=0)
+            ax.axvspan(t - half, t + half, color="red", alpha=0.15, lw=0)
     ax.set_xlabel("time (s)")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
