@@ -22,6 +22,7 @@ import time
 import roma
 import torch
 
+from torchmocap.utils import torch_threads
 from torchmocap.correspondence import Correspondences
 from torchmocap.icp import (
     ICPOptions,
@@ -122,11 +123,8 @@ def run(devices: list[str], quick: bool = False, threads: int | None = 1) -> lis
     n_model, n_hull, iters = (1500, 5000, 5) if quick else (3000, 15000, 15)
     batch = 4 if quick else 32
     repeats = 1 if quick else 3
-    old_threads = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
     records: list[dict] = []
-    try:
+    with torch_threads(threads or None):
         for device in devices:
             if device.startswith("cuda") and not torch.cuda.is_available():
                 print(f"skipping {device}: CUDA not available")
@@ -155,8 +153,6 @@ def run(devices: list[str], quick: bool = False, threads: int | None = 1) -> lis
                         f"{device:5s} {rec['config']:40s} {rec['ms_per_frame']:9.1f} ms/frame   "
                         f"baseline {rec['baseline_ms_per_frame']:8.1f}   x{base * B / sec:5.1f}"
                     )
-    finally:
-        torch.set_num_threads(old_threads)
     return records
 
 

@@ -305,12 +305,10 @@ def run_grid(cells: Sequence[Cell], out: str | Path, config: Optional[str | Path
     Returns:
         the records (one per cell, in order).
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # thread oversubscription makes rendering ~20x slower on small hosts
-    try:
+    from torchmocap.utils import torch_threads
+
+    with torch_threads(1):  # thread oversubscription makes rendering ~20x slower on small hosts
         return _run_grid(cells, Path(out), config, overrides, reuse_captures, progress, repository)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run_grid(cells, out: Path, config, overrides, reuse_captures, progress, repository) -> list[dict[str, Any]]:

@@ -30,6 +30,7 @@ import pytest
 import torch
 from scipy import ndimage
 
+from torchmocap.utils import torch_threads
 from torchmocap.cameras import ring_rig
 from torchmocap.errors import ConfigError, ShapeError
 from torchmocap.hull import (
@@ -193,10 +194,8 @@ SHAPES = {
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     """The shared 2-core test machine: OpenMP threads fighting other processes stall every op."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")

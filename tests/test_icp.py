@@ -7,6 +7,7 @@ import pytest
 import roma
 import torch
 
+from torchmocap.utils import torch_threads
 from torchmocap.correspondence import Correspondences
 from torchmocap.errors import ConfigError, ShapeError
 from torchmocap.icp import (
@@ -34,10 +35,8 @@ S = NUM_SEGMENTS
 @pytest.fixture(autouse=True)
 def _one_thread():
     # The solver's small kernels run faster on one thread on a shared machine.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with torch_threads(1):
+        yield
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:

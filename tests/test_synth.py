@@ -12,6 +12,7 @@ import pytest
 import torch
 import trimesh
 
+from torchmocap.utils import torch_threads
 from torchmocap import kinematics, motions, names, render, synth
 from torchmocap.cameras import CameraRig, ring_rig
 from torchmocap.errors import ConfigError, ShapeError
@@ -37,10 +38,8 @@ def distorted_ring(C: int = 4, k1: float = -0.12, size=SMALL) -> CameraRig:
 def one_thread():
     """Rendering is many small tensor ops: on a shared CPU, one intra-op thread is several times
     faster than two that contend. Restored after this module."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")
