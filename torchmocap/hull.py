@@ -230,25 +230,29 @@ def _distorted(rig: CameraRig) -> bool:
     return bool((rig.dist != 0).any())
 
 
-def _pixels(xc: torch.Tensor, yc: torch.Tensor, zc: torch.Tensor, rig: CameraRig) -> tuple[torch.Tensor, torch.Tensor]:
+def _pixels(xc: torch.Tensor, yc: torch.Tensor, zc: torch.Tensor, rig: CameraRig,
+            distorted: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Camera coordinates (N, C) each -> distorted pixels u, v (N, C), as :meth:`CameraRig.project`.
 
     Elementwise only, so a point gets bitwise the same pixel whatever batch it is projected in.
+    ``distorted`` (default: any coefficient of ``rig`` is non-zero) selects the distortion step; pass
+    the whole rig's flag when ``rig`` holds a subset of its cameras, so they take the same path.
     """
     x = xc / zc  # depth <= 0 gives garbage (or inf / nan) that _nearest marks out of view
     y = yc / zc
     K = rig.K
     u = K[:, 0, 0] * x + K[:, 0, 1] * y + K[:, 0, 2]
     v = K[:, 1, 1] * y + K[:, 1, 2]
-    if _distorted(rig):
+    if _distorted(rig) if distorted is None else distorted:
         uv = distort_points(torch.stack([u.T, v.T], -1), K, rig.dist)  # (C, N, 2)
         u, v = uv[..., 0].T, uv[..., 1].T
     return u, v
 
 
-def _nearest(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, rig: CameraRig, W: int):
-    """Nearest pixel of each centre as a flat index ``v * W + u`` (N, C) long (0 where out of view),
-    and whether the centre is in view of each camera (N, C) bool.
+def _nearest(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, rig: CameraRig, W: int,
+             index_dtype: torch.dtype = torch.long):
+    """Nearest pixel of each centre as a flat index ``v * W + u`` (N, C) of ``index_dtype`` (0 where
+    out of view), and whether the centre is in view of each camera (N, C) bool.
 
     In view: depth > 0 and ``floor(u + 0.5)``, ``floor(v + 0.5)`` inside the camera's own size
     (NaN and inf compare false).
@@ -258,18 +262,21 @@ def _nearest(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, rig: CameraR
     wmax = (rig.sizes[:, 0] - 1).to(u.dtype)
     hmax = (rig.sizes[:, 1] - 1).to(u.dtype)
     inview = (depth > 0) & (uf >= 0) & (uf <= wmax) & (vf >= 0) & (vf <= hmax)
-    zero = torch.zeros_like(uf)
     if u.dtype == torch.float64 or W * int(rig.sizes[:, 1].max()) < 2 ** 24:  # v * W + u exact in float
-        pix = torch.where(inview, vf * W + uf, zero).long()
+        pix = torch.where(inview, vf * W + uf, 0.0).to(index_dtype)
     else:
-        pix = torch.where(inview, vf, zero).long() * W + torch.where(inview, uf, zero).long()
+        pix = torch.where(inview, vf, 0.0).long() * W + torch.where(inview, uf, 0.0).long()
     return pix, inview
 
 
 def _rule(fg: torch.Tensor, seen: torch.Tensor, min_views: int) -> torch.Tensor:
-    """The keep rule on (..., N, C) foreground / seen flags -> (..., N)."""
-    bg_any = (seen & ~fg).any(-1)
-    return ~bg_any & (fg.sum(-1) >= min_views)
+    """The keep rule on (..., N, C) foreground / seen flags (``fg`` implies ``seen``) -> (..., N).
+
+    No camera says background iff as many cameras see the centre as call it foreground.
+    """
+    n_fg = fg.view(torch.uint8).sum(-1, dtype=torch.int32)
+    n_seen = seen.view(torch.uint8).sum(-1, dtype=torch.int32)
+    return (n_seen == n_fg) & (n_fg >= min_views)
 
 
 def _centre_verdict(tab: _Tables, ijk: torch.Tensor, pc: torch.Tensor, pb: torch.Tensor, flat: torch.Tensor,
@@ -282,15 +289,75 @@ def _centre_verdict(tab: _Tables, ijk: torch.Tensor, pc: torch.Tensor, pb: torch
     """
     cam = (tab.ax.index_select(0, ijk[:, 0]) + tab.ay.index_select(0, ijk[:, 1])) + tab.az.index_select(0, ijk[:, 2])
     u, v = _pixels(cam[:, 0], cam[:, 1], cam[:, 2], rig)
-    pix, inview = _nearest(u, v, cam[:, 2], rig, W)  # (N, C)
     B, C = camera_valid.shape
     HW = flat.numel() // (B * C)
+    idt = torch.int32 if flat.numel() < 2 ** 31 else torch.long
+    pix, inview = _nearest(u, v, cam[:, 2], rig, W, idt)  # (N, C)
     if B > 1:  # with one frame the pairs are exactly the cells, in order
         pix, inview = pix.index_select(0, pc), inview.index_select(0, pc)
     seen = inview & camera_valid.index_select(0, pb)  # (P, C)
-    off = (pb.unsqueeze(1) * C + torch.arange(C, device=ijk.device)) * HW
+    off = (pb.to(idt).unsqueeze(1) * C + torch.arange(C, device=ijk.device, dtype=idt)) * HW
     fg = flat.index_select(0, (pix + off).view(-1)).view(pix.shape) & seen
     return _rule(fg, seen, min_views)
+
+
+class _OneCam(NamedTuple):
+    """The intrinsics of one camera of a rig, shaped as a one-camera rig for :func:`_pixels`."""
+
+    K: torch.Tensor  # (1, 3, 3)
+    dist: torch.Tensor  # (1, n)
+    sizes: torch.Tensor  # (1, 2)
+
+
+def _children_verdict(tab: _Tables, pijk: torch.Tensor, pb: torch.Tensor, need: torch.Tensor, n_fg: torch.Tensor,
+                      flat: torch.Tensor, rig: CameraRig, camera_valid: torch.Tensor, W: int, min_views: int,
+                      dims: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The finest-level test of the (up to) 8 voxels of mixed 2-cells, only against undecided cameras.
+
+    ``pijk`` (P, 3) are the 2-cells of the (cell, frame) pairs, ``pb`` (P,) their frames, ``need``
+    (P, C) bool the cameras whose verdict on the cell is not known; every other camera is known to
+    say foreground for every voxel of the cell (``n_fg`` (P,) of them) or to be unknown. The needed
+    (voxel, camera) entries are projected camera by camera with the same elementwise code as
+    :func:`carve_dense`, so they get bitwise the same pixels.
+
+    Returns:
+        the voxels (8 P, 3) (child ``k`` of pair ``p`` at ``8 p + k``), their frames (8 P,) and keep
+        flags (8 P,) bool (False for a child outside the grid).
+    """
+    B, C = camera_valid.shape
+    dev = pijk.device
+    HW = flat.numel() // (B * C)
+    idt = torch.int32 if flat.numel() < 2 ** 31 else torch.long
+    distorted = _distorted(rig)
+    child = (pijk.unsqueeze(1) * 2 + torch.tensor(_CHILD, device=dev)).reshape(-1, 3)  # (8 P, 3)
+    inside = (child < dims).all(-1)
+    cb = pb.repeat_interleave(8)
+    clamped = torch.minimum(child, dims - 1)  # the gathers of children outside the grid stay in range
+    gi, gj, gk = (clamped[:, a].contiguous() for a in range(3))
+    n_fg = n_fg.to(torch.int32).repeat_interleave(8)
+    n_bg = torch.zeros_like(n_fg)
+    cam_c, par = need.T.contiguous().nonzero(as_tuple=True)  # (parent pair, camera) entries by camera
+    per_cam = torch.bincount(cam_c, minlength=C).tolist()
+    ax, ay, az = (t.permute(2, 0, 1).contiguous() for t in tab)  # camera-major (C, n, 3)
+    ar8 = torch.arange(8, device=dev)
+    start = 0
+    for c in range(C):
+        m = per_cam[c]
+        if m == 0:
+            continue
+        e = (par[start:start + m].unsqueeze(1) * 8 + ar8).reshape(-1)  # child pairs (8 m,)
+        start += m
+        cam = (ax[c].index_select(0, gi.index_select(0, e)) + ay[c].index_select(0, gj.index_select(0, e))) \
+            + az[c].index_select(0, gk.index_select(0, e))  # (8 m, 3)
+        one = _OneCam(rig.K[c:c + 1], rig.dist[c:c + 1], rig.sizes[c:c + 1])
+        u, v = _pixels(cam[:, 0:1], cam[:, 1:2], cam[:, 2:3], one, distorted)
+        pix, inview = _nearest(u, v, cam[:, 2:3], one, W, idt)  # (8 m, 1)
+        f = cb.index_select(0, e)
+        seen = inview[:, 0] & camera_valid[:, c].index_select(0, f)
+        fg = flat.index_select(0, (f.to(idt) * C + c) * HW + pix[:, 0]) & seen
+        n_fg.index_add_(0, e, fg.to(torch.int32))
+        n_bg.index_add_(0, e, (seen & ~fg).to(torch.int32))
+    return child, cb, inside & (n_bg == 0) & (n_fg >= min_views)
 
 
 # ---------------------------------------------------------------------------------------- dense carve
@@ -439,6 +506,16 @@ def _distortion_bounds(rig: CameraRig, guard: float) -> tuple[torch.Tensor, torc
 _CHILD = [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
 
 
+def _zeros_bool(shape: tuple[int, ...], device: torch.device) -> torch.Tensor:
+    """A zero bool tensor. On the CPU it comes from ``calloc`` (via numpy), whose large blocks are
+    zero pages mapped on first touch: a sparse hull never pays for clearing the whole grid."""
+    if device.type == "cpu":
+        import numpy as np
+
+        return torch.from_numpy(np.zeros(shape, dtype=np.bool_))
+    return torch.zeros(shape, dtype=torch.bool, device=device)
+
+
 def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, levels: int | None = None,
                          min_views: int = 2, camera_valid: torch.Tensor | None = None,
                          distortion_margin_px: float = 0.25, distortion_guard: float = 0.25) -> VoxelGrid:
@@ -476,7 +553,9 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
     otherwise **mixed** and split into its (up to) 8 children. Both verdicts hold for every finest
     centre of the cell under the module's rule, so the result equals the dense carve. At the finest
     level (s = 1) the centre is tested exactly as :func:`carve_dense` tests it (the same elementwise
-    projection code, hence the same floating-point pixels).
+    projection code, hence the same floating-point pixels), against only the cameras whose verdict
+    the parent 2-cell left open (a camera all foreground or all unknown on the cell says the same
+    for each of its voxels).
 
     Args:
         masks: (B, C, H, W) bool silhouettes (or (C, H, W)), padded to the largest camera.
@@ -503,8 +582,9 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
     sat = _sat(masks).to(dev)
     W1 = W + 1
     dims = torch.tensor([X, Y, Z], device=dev)
-    wmax = rig.sizes[:, 0] - 1  # (C,)
-    hmax = rig.sizes[:, 1] - 1
+    wmax = (rig.sizes[:, 0] - 1).to(torch.int32)  # (C,)
+    hmax = (rig.sizes[:, 1] - 1).to(torch.int32)
+    zero_c = torch.zeros_like(hmax)
     cam_ar = torch.arange(C, device=dev)
     absR = rig.R.abs()
     K = rig.K
@@ -523,9 +603,10 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         gw = distortion_guard * rig.sizes[:, 0].to(rig.dtype)
         gh = distortion_guard * rig.sizes[:, 1].to(rig.dtype)
 
-    occ = torch.zeros(B, X, Y, Z, dtype=torch.bool, device=dev)
+    occ = _zeros_bool((B, X, Y, Z), dev)
     occ_flat = occ.view(-1)
     count = torch.zeros(B, dtype=torch.long, device=dev)
+    touch = torch.zeros(B, 6, dtype=torch.long, device=dev)  # kept voxels on each face of the volume
 
     def fill(b, ijk, s):  # mark all finest voxels of the cells ijk (N, 3) of side s in frames b (N,) as kept
         if b.numel() == 0:
@@ -533,6 +614,7 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         lo = ijk * s  # (N, 3)
         hi = torch.minimum(lo + s, dims) - 1
         count.index_add_(0, b, (hi - lo + 1).prod(1))
+        touch.index_add_(0, b, torch.stack([lo == 0, hi == dims - 1], -1).reshape(-1, 6).long())
         if s == 1:
             occ_flat[((b * X + lo[:, 0]) * Y + lo[:, 1]) * Z + lo[:, 2]] = True
             return
@@ -554,12 +636,13 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
     child_off = torch.tensor(_CHILD, device=dev)
     idx_dtype = torch.int32 if sat.numel() < 2 ** 31 else torch.long
     frame_off = ((torch.arange(B, device=dev).unsqueeze(1) * C + cam_ar) * ((H + 1) * W1)).to(idx_dtype)  # (B, C)
+    all_valid = bool(camera_valid.all())
     for level in range(L):
         s = 2 ** (L - 1 - level)
         if pc.numel() == 0:
             break
         if s == 1:
-            keep = _centre_verdict(tab, ijk, pc, pb, flat, rig, camera_valid, W, min_views)
+            keep = _centre_verdict(tab, ijk, pc, pb, flat, rig, camera_valid, W, min_views)  # a one-level carve
             fill(pb[keep], ijk.index_select(0, pc[keep]), 1)
             break
         # the box spanned by the cell's finest centres: camera coordinates of its middle and its exact
@@ -572,9 +655,8 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         zlo = mz - rz
         front = zlo > 0  # (N, C): every centre of the cell in front of the camera
         behind = (mz + rz) <= 0  # every centre behind it
-        one = torch.ones_like(mz)
-        zs = torch.where(front, mz, one)
-        den = zs * torch.where(front, zlo, one)
+        zs = torch.where(front, mz, 1.0)
+        den = zs * torch.where(front, zlo, 1.0)
         dx = (zs * rx + mx.abs() * rz) / den
         dy = (zs * ry + my.abs() * rz) / den
         xn = mx / zs
@@ -611,17 +693,16 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
             umax = (d[..., 0].amax(-1).T + margin)
             vmin = (d[..., 1].amin(-1).T - margin)
             vmax = (d[..., 1].amax(-1).T + margin)
-        else:
-            umin, umax, vmin, vmax = umin - eps, umax + eps, vmin - eps, vmax + eps
+            rect = torch.stack([umin, umax, vmin, vmax]).add_(0.5)
+        else:  # the rounding margin folded into the nearest-pixel shift
+            rect = torch.stack([umin, umax, vmin, vmax]).add_(torch.tensor([0.5 - eps, 0.5 + eps, 0.5 - eps, 0.5 + eps],
+                                                                           dtype=umin.dtype, device=dev)[:, None, None])
         lim = 1e7
-        iu0 = torch.floor(umin.clamp(-lim, lim) + 0.5).long()
-        iu1 = torch.floor(umax.clamp(-lim, lim) + 0.5).long()
-        iv0 = torch.floor(vmin.clamp(-lim, lim) + 0.5).long()
-        iv1 = torch.floor(vmax.clamp(-lim, lim) + 0.5).long()
+        iu0, iu1, iv0, iv1 = rect.clamp_(-lim, lim).floor_().int()  # |values| <= 1e7: exact in int32
         full_in = (iu0 >= 0) & (iu1 <= wmax) & (iv0 >= 0) & (iv1 <= hmax)
         out = (iu1 < 0) | (iu0 > wmax) | (iv1 < 0) | (iv0 > hmax)
-        cu0, cu1 = torch.minimum(iu0.clamp(min=0), wmax), torch.minimum(iu1.clamp(min=0), wmax)
-        cv0, cv1 = torch.minimum(iv0.clamp(min=0), hmax), torch.minimum(iv1.clamp(min=0), hmax)
+        cu0, cu1 = torch.clamp(iu0, zero_c, wmax), torch.clamp(iu1, zero_c, wmax)
+        cv0, cv1 = torch.clamp(iv0, zero_c, hmax), torch.clamp(iv1, zero_c, hmax)
         r0 = cv0 * W1
         r1 = (cv1 + 1) * W1
         corners = torch.stack([r1 + cu1 + 1, r0 + cu1 + 1, r1 + cu0, r0 + cu0]).to(idx_dtype)  # (4, N, C)
@@ -635,10 +716,13 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
             flags = flags.index_select(1, pc)
         idx = corners + frame_off.index_select(0, pb)  # (4, P, C)
         sv = sat.index_select(0, idx.view(-1)).view(idx.shape)
-        cnt = (sv[0] - sv[1] - sv[2] + sv[3]).long()  # (P, C) foreground pixels in the range
-        cvp = camera_valid.index_select(0, pb)  # (P, C)
-        det_in = flags[0] & cvp
-        undet = flags[1] & cvp
+        cnt = (sv[0] - sv[1] - sv[2]) + sv[3]  # (P, C) foreground pixels in the range (int32)
+        if all_valid:
+            det_in, undet = flags[0], flags[1]
+        else:
+            cvp = camera_valid.index_select(0, pb)  # (P, C)
+            det_in = flags[0] & cvp
+            undet = flags[1] & cvp
         inside_all = det_in & flags[2]
         any_fg = cnt > 0
         any_bg = cnt < area
@@ -646,11 +730,18 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         all_fg = inside_all & ~any_bg
         poss_bg = (det_in & any_bg) | undet
         poss_fg = (det_in & any_fg) | undet
-        empty = all_bg.any(-1) | (poss_fg.sum(-1) < min_views)  # (P,)
-        full = ~poss_bg.any(-1) & (all_fg.sum(-1) >= min_views) & ~empty
+        empty = all_bg.any(-1) | (poss_fg.view(torch.uint8).sum(-1, dtype=torch.int32) < min_views)  # (P,)
+        full = ~poss_bg.any(-1) & (all_fg.view(torch.uint8).sum(-1, dtype=torch.int32) >= min_views) & ~empty
         if bool(full.any()):
             fill(pb[full], ijk.index_select(0, pc[full]), s)
         mixed = ~(empty | full)
+        if s == 2:  # a camera all foreground or all unknown on the cell is so for each of its voxels
+            need = ((det_in & ~all_fg) | undet)[mixed]
+            n_fg = all_fg.view(torch.uint8).sum(-1, dtype=torch.int32)[mixed]
+            child, cb, keep = _children_verdict(tab, ijk.index_select(0, pc[mixed]), pb[mixed], need, n_fg, flat,
+                                                rig, camera_valid, W, min_views, dims)
+            fill(cb[keep], child[keep], 1)
+            break
         pc, pb = pc[mixed], pb[mixed]
         # distinct parents of the mixed pairs, renumbered without sorting
         mark = torch.zeros(ijk.shape[0], dtype=torch.bool, device=dev)
@@ -665,7 +756,7 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         ok = inside.index_select(0, cpair)
         pc = newid.index_select(0, cpair)[ok]
         pb = pb.repeat_interleave(8)[ok]
-    return _finish(grid, occ, camera_valid, rig, warnings, valid=count > 0)
+    return _finish(grid, occ, camera_valid, rig, warnings, valid=count > 0, faces=touch > 0)
 
 
 def _level_tables(tab: _Tables, absR: torch.Tensor, grid: VoxelGrid, s: int):
