@@ -92,16 +92,20 @@ def make_scene(b: int = 2, c: int = 2, seed: int = 0, hole: bool = True, shadow:
 # --------------------------------------------------------------------------------------------
 
 def test_iou_with_exact_mask(dtype):
-    frames, plate, person, _, _ = make_scene()
+    frames, plate, person, _, _ = make_scene(hole=False)
     masks = subtract_background(frames.to(dtype), plate.to(dtype))
     assert masks.shape == person.shape and masks.dtype == torch.bool
     iou = mask_iou(masks, person)
     assert iou.shape == (2, 2)
     assert (iou >= 0.98).all(), iou
+    # a person with a background-coloured patch (10 % of its area): exact once all holes are filled
+    frames, plate, person, _, _ = make_scene()
+    iou = mask_iou(subtract_background(frames.to(dtype), plate.to(dtype), max_hole_fraction=1.0), person)
+    assert (iou >= 0.98).all(), iou
 
 
 def test_uint8_input_matches_float():
-    frames, plate, person, _, _ = make_scene(seed=1)
+    frames, plate, person, _, _ = make_scene(seed=1, hole=False)
     f8 = (frames * 255).round().to(torch.uint8)
     p8 = (plate * 255).round().to(torch.uint8)
     m8 = subtract_background(f8, p8)
@@ -122,13 +126,39 @@ def test_shadow_not_segmented():
 
 
 def test_holes_are_filled():
-    frames, plate, _, _, holes = make_scene()
+    frames, plate, person, _, holes = make_scene()
     raw = foreground_mask(frames, plate)
     assert (raw & holes).sum() < 0.1 * holes.sum()  # the hole really is missing from the raw mask
-    unfilled = subtract_background(frames, plate, fill_holes=False)
+    unfilled = subtract_background(frames, plate, fill_holes=False, max_hole_fraction=1.0)
     assert (unfilled & holes).sum() < 0.5 * holes.sum()  # closing alone does not fill it
-    masks = subtract_background(frames, plate)
+    masks = subtract_background(frames, plate, max_hole_fraction=1.0)
     assert (masks | ~holes).all()
+    assert torch.equal(masks, subtract_background(frames, plate))  # the default fills every hole
+    # FIDELITY fills only holes up to 0.2 % of the mask: this one (about 10 %) could be a real
+    # loop between limbs and stays open, while the pixels around it are kept.
+    frac = (holes.flatten(-2).sum(-1).double() / person.flatten(-2).sum(-1)).min()
+    assert frac > silhouettes.FIDELITY["max_hole_fraction"]
+    default = subtract_background(frames, plate, max_hole_fraction=silhouettes.FIDELITY["max_hole_fraction"])
+    assert (default & holes).sum() < 0.1 * holes.sum()
+    assert torch.equal(default & ~holes, masks & ~holes)
+
+
+def test_radii_scale_with_image_size():
+    assert silhouettes.scaled_radius(3, (1080, 1920)) == 3
+    assert silhouettes.scaled_radius(3, (480, 640)) == 1 and silhouettes.scaled_radius(1, (480, 640)) == 0
+    assert silhouettes.scaled_radius(3, (1920, 1080), 640) == 9
+    assert silhouettes.scaled_radius(3, (120, 160), 0) == 3  # 0: pixels as given
+    with pytest.raises(ConfigError, match="reference_size"):
+        SilhouetteParams(reference_size=-1)
+    # clean_masks applies the scaled radii: a 3-pixel gap is bridged by a closing of 3 px, not of 1 px
+    m = torch.zeros(1, 1, 60, 80, dtype=torch.bool)
+    m[..., 10:50, 10:39] = True
+    m[..., 10:50, 42:70] = True
+    opts = dict(opening_radius=0, fill_holes=False)
+    at_ref = clean_masks(m, closing_radius=3, reference_size=80, **opts)
+    assert torch.equal(at_ref[0, 0], morphology(m[0], 3, "closing")[0]) and at_ref[..., 30, 39:42].all()
+    scaled = clean_masks(m, closing_radius=3, reference_size=240, **opts)
+    assert torch.equal(scaled[0, 0], morphology(m[0], 1, "closing")[0]) and not scaled[..., 30, 40].any()
 
 
 def test_distractor_removed_by_largest_component():

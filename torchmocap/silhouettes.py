@@ -20,8 +20,9 @@ Pipeline (the seed paper thresholds intensity and colour; shadows and cleanup ar
    unless it looks like a shadow: brightness ratio to the plate in
    [``shadow_min_ratio``, ``shadow_max_ratio``] with chromaticity distortion below
    ``shadow_color_threshold``.
-2. :func:`clean_masks`: morphological opening then closing with discs, keep the largest
-   connected component (and those at least ``component_ratio`` times its area), fill holes.
+2. :func:`clean_masks`: morphological opening then closing with discs (radii in pixels, or
+   scaled to the image size), keep the largest connected component (and those at least
+   ``component_ratio`` times its area), fill holes (all, or only small ones).
 
 :func:`subtract_background` does both. :func:`median_background` builds a plate from the
 sequence itself when none was recorded. :class:`MediaPipeSegmenter` (optional extra
@@ -54,6 +55,8 @@ __all__ = [
     "mask_iou",
     "median_background",
     "morphology",
+    "scaled_radius",
+    "FIDELITY",
     "subtract_background",
 ]
 
@@ -105,10 +108,20 @@ class SilhouetteParams:
     silhouette by a one-pixel ring (IoU 0.91 instead of 1.0), so the opening handles noise."""
 
     opening_radius: int = 1
-    """Disc radius (pixels) of the morphological opening that removes speckle; 0 disables it."""
+    """Disc radius (pixels at ``reference_size``) of the morphological opening that removes
+    speckle; 0 disables it."""
 
     closing_radius: int = 3
-    """Disc radius (pixels) of the closing that bridges thin gaps; 0 disables it."""
+    """Disc radius (pixels at ``reference_size``) of the closing that bridges thin gaps; 0
+    disables it."""
+
+    reference_size: int = 0
+    """0 (the default): the radii above are pixels. Otherwise they are pixels of an image whose
+    longer side has this many pixels, and an image of longer side L uses
+    ``round(radius · L / reference_size)`` (half up), so the clean-up covers the same part of
+    the body at any resolution: 1920 makes them 0 and 1 at VGA. A closing of 3 px at VGA bridges
+    forearm and trunk and fills crotch and armpits (IoU with the exact mask down to 0.973 on
+    rendered frames, docs/silhouettes.md)."""
 
     component_ratio: float = 0.2
     """Keep the largest connected component and every component with at least this fraction of
@@ -121,11 +134,14 @@ class SilhouetteParams:
     """Fill background regions that do not touch the image border."""
 
     max_hole_fraction: float = 1.0
-    """Fill only holes up to this fraction of the image's mask area (1.0: every hole). Closed
-    loops (legs touching, a hand on the hip) are real holes: on the Pose2Sim demo one such loop
-    was 5.5 % of the mask; background-subtraction holes (clothes that match the background)
-    can be as large. A visual hull forgives a filled loop (other views carve it) but not a
-    missed body part, hence the default."""
+    """Fill only holes up to this fraction of the image's mask area (1.0, the default: every
+    hole). Closed loops between limbs are real holes and common: on rendered VGA frames of
+    ordinary poses (A-pose arms seen obliquely, a throwing stride, forearms in gait) they were
+    0.7-6 % of the mask and filling them cost up to 8 % IoU; on the Pose2Sim demo the loop
+    between the legs was 5.5 %. Background-subtraction holes (clothes that match the
+    background) can be as large. The default fills them all: a visual hull forgives a filled
+    loop (other views carve it) but not a missed body part, and the tracker did better with it
+    (docs/silhouettes.md: the accuracy cells got worse with ``FIDELITY``)."""
 
     backend: str = "auto"
     """Morphology and component labelling: ``"kornia"`` (``kornia.morphology``,
@@ -145,7 +161,7 @@ class SilhouetteParams:
                 "SilhouetteParams: expected shadow_min_ratio <= shadow_max_ratio, got "
                 f"{self.shadow_min_ratio} > {self.shadow_max_ratio}"
             )
-        for name in ("opening_radius", "closing_radius", "min_component_area"):
+        for name in ("opening_radius", "closing_radius", "min_component_area", "reference_size"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
                 raise ConfigError(f"SilhouetteParams.{name}: expected an integer >= 0, got {value!r}")
@@ -461,6 +477,30 @@ def morphology(masks: torch.Tensor, radius: int, op: str, backend: str = "auto")
     return torch.from_numpy(out).to(masks.device) > 0
 
 
+#: Clean-up that keeps the silhouette closest to the true one (radii scaled from full HD, only
+#: specks filled): on rendered VGA frames IoU >= 0.989 with the exact masks, against 0.920 for
+#: the defaults, whose filled loops and 3-pixel closing the tracker nevertheless did better with
+#: (docs/silhouettes.md). ``silhouettes.params: {reference_size: 1920, max_hole_fraction: 0.002}``
+#: in a run config.
+FIDELITY = {"reference_size": 1920, "max_hole_fraction": 0.002}
+
+
+def scaled_radius(radius: int, size: tuple[int, int], reference_size: int = 1920) -> int:
+    """A disc radius given at ``reference_size`` pixels, for an image of ``size``.
+
+    Args:
+        radius: pixels at an image whose longer side is ``reference_size``.
+        size: (H, W) of the image (the order does not matter: the longer side is used).
+        reference_size: the longer side the radius refers to; 0 returns ``radius`` unchanged.
+
+    Returns:
+        ``floor(radius · max(H, W) / reference_size + 0.5)`` (rounded half up), >= 0.
+    """
+    if reference_size <= 0 or radius <= 0:
+        return int(radius)
+    return int(math.floor(radius * max(int(size[0]), int(size[1])) / reference_size + 0.5))
+
+
 def clean_masks(
     masks: torch.Tensor, params: SilhouetteParams | None = None, **overrides: Any
 ) -> torch.Tensor:
@@ -468,8 +508,9 @@ def clean_masks(
 
     Usable on background-subtraction output, learned-segmenter output or the capture's
     ``silhouettes/`` masks. Only the ``opening_radius``, ``closing_radius``,
-    ``component_ratio``, ``min_component_area``, ``fill_holes``, ``max_hole_fraction`` and
-    ``backend`` fields of ``params`` are used.
+    ``reference_size``, ``component_ratio``, ``min_component_area``, ``fill_holes``,
+    ``max_hole_fraction`` and ``backend`` fields of ``params`` are used. The disc radii are
+    scaled to the image size by :func:`scaled_radius`.
 
     Args:
         masks: ``(B, C, H, W)`` (any leading dims), bool or numeric (non-zero = person).
@@ -485,8 +526,8 @@ def clean_masks(
     if m.numel() == 0:
         return m.clone()
     m = m.reshape(-1, h, w)
-    m = morphology(m, p.opening_radius, "opening", p.backend)
-    m = morphology(m, p.closing_radius, "closing", p.backend)
+    m = morphology(m, scaled_radius(p.opening_radius, (h, w), p.reference_size), "opening", p.backend)
+    m = morphology(m, scaled_radius(p.closing_radius, (h, w), p.reference_size), "closing", p.backend)
     if p.component_ratio > 0 or p.min_component_area > 0:
         m = keep_large_components(m, p.component_ratio, p.min_component_area, p.backend)
     if p.fill_holes:
@@ -660,6 +701,7 @@ class MediaPipeSegmenter:
         self.smooth_segmentation = bool(smooth_segmentation)
         self.min_detection_confidence = float(min_detection_confidence)
         self._trackers: dict = {}
+        self.last_landmarks: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def _tracker(self, camera: Hashable):
         if camera not in self._trackers:
@@ -685,6 +727,11 @@ class MediaPipeSegmenter:
         Returns:
             ``(B, C, H, W)`` probabilities in [0, 1] (0 where no person was found), float in the
             frames' float dtype (the default dtype for uint8), on the frames' device.
+
+        The pose model's 33 BlazePose landmarks of the same frames are kept in
+        ``last_landmarks``: pixels ``(B, C, 33, 2)`` float64 (OpenCV pixel centres) and
+        visibility ``(B, C, 33)`` in [0, 1] (0 where no person was found), on the CPU; see
+        :mod:`torchmocap.init_pose` for their use.
         """
         check_shape(frames, ["B", "C", "3", "H", "W"], "frames")
         dtype = frames.dtype if frames.is_floating_point() else torch.get_default_dtype()
@@ -698,11 +745,18 @@ class MediaPipeSegmenter:
         if len(keys) != c:
             raise ShapeError(f"MediaPipeSegmenter: {len(keys)} camera keys for {c} cameras in frames")
         out = np.zeros((b, c, h, w), dtype=np.float32)
+        px = np.zeros((b, c, 33, 2))
+        vis = np.zeros((b, c, 33))
         for i in range(b):
             for j in range(c):
                 result = self._tracker(keys[j]).process(arr[i, j])
                 if result.segmentation_mask is not None:
                     out[i, j] = result.segmentation_mask
+                if result.pose_landmarks is not None:
+                    for k, lm in enumerate(result.pose_landmarks.landmark):
+                        px[i, j, k] = (lm.x * w - 0.5, lm.y * h - 0.5)
+                        vis[i, j, k] = lm.visibility
+        self.last_landmarks = (torch.from_numpy(px), torch.from_numpy(vis))
         return torch.from_numpy(out).to(device=frames.device, dtype=dtype)
 
     def __call__(self, frames: torch.Tensor, cameras: Sequence[Hashable] | None = None) -> torch.Tensor:
