@@ -12,6 +12,7 @@ from torchmocap.correspondence import Correspondences
 from torchmocap.errors import ConfigError, ShapeError
 from torchmocap.icp import (
     ICPOptions,
+    anchor_terms,
     Tracker,
     TrackerOptions,
     apply_increment,
@@ -255,6 +256,135 @@ def test_broken_sample_does_not_disturb_the_batch():
     for b in (0, 2):
         one = solve_pose(body.points, body.labels, body.joints, hull[b:b + 1], init_poses=init[b:b + 1])
         torch.testing.assert_close(one.poses[0], sol.poses[b], atol=1e-9, rtol=0)
+
+
+def test_anchor_term_matches_jacrev():
+    """The anchor term's block normal equations equal the dense products of jacrev."""
+    body = procedural_body(400, seed=3)
+    B = 2
+    g = torch.Generator().manual_seed(4)
+    poses = _random_pose(body, B, seed=6, spread=0.4)
+    poses = apply_increment(poses, 0.05 * torch.randn(B, S, 6, generator=g, dtype=F64), torch.zeros(B, S, 3, dtype=F64))
+    y = torch.randn(B, NUM_JOINTS, 3, generator=g, dtype=F64)
+    w = torch.rand(B, NUM_JOINTS, generator=g, dtype=F64) * 5
+    w[0, 3] = 0.0
+    cen = segment_centroids(body.points, body.labels)
+    pairs = torch.tensor(__import__("torchmocap.names", fromlist=["JOINT_PAIRS"]).JOINT_PAIRS)
+
+    def f(delta):
+        c = torch.einsum("bsij,sj->bsi", poses[..., :3, :3], cen) + poses[..., :3, 3]
+        a_p, a_c = joint_predictions(apply_increment(poses, delta, c), body.joints)
+        sw = w.sqrt()[..., None]
+        return torch.cat([((a_p - y) * sw).reshape(B, -1), ((a_c - y) * sw).reshape(B, -1)], 1)
+
+    d0 = torch.zeros(B, S, 6, dtype=F64)
+    Jr = torch.func.jacrev(f)(d0)
+    Jr = torch.stack([Jr[b, :, b].reshape(Jr.shape[1], 6 * S) for b in range(B)])
+    r = f(d0)
+    JtJ, Jtr, cost = anchor_terms(poses, body.joints, pairs, cen, y, w)
+    torch.testing.assert_close(JtJ, Jr.transpose(1, 2) @ Jr, atol=1e-10, rtol=1e-12)
+    torch.testing.assert_close(Jtr, (Jr.transpose(1, 2) @ r[..., None])[..., 0], atol=1e-10, rtol=1e-12)
+    torch.testing.assert_close(cost, (r**2).sum(-1), atol=1e-10, rtol=1e-12)
+
+
+def test_anchors_at_the_true_joints_keep_exact_recovery():
+    body = procedural_body(3000)
+    truth = _random_pose(body, 2, seed=2)
+    hull = transform_points(truth, body.points, body.labels)
+    init = _perturb(body, truth, seed=5)
+    y = joint_predictions(truth, body.joints)[0]
+    w = torch.full((2, NUM_JOINTS), 50.0, dtype=F64)
+    opt = ICPOptions(max_iterations=80, symmetric=True, xtol=1e-10)
+    sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt,
+                     anchors=y, anchor_weights=w)
+    r_err = roma.rotmat_geodesic_distance(sol.poses[..., :3, :3], truth[..., :3, :3])
+    t_err = (sol.poses[..., :3, 3] - truth[..., :3, 3]).norm(dim=-1)
+    assert sol.converged.all() and r_err.max() < 1e-3 and t_err.max() < 1e-4
+
+
+def test_anchors_pull_a_segment_the_points_leave_free():
+    """With the left forearm's and hand's hull points removed, only the anchors at the true wrist
+    and elbow say where they are: with anchors the wrist lands there, without it stays put."""
+    body = procedural_body(3000)
+    truth = _random_pose(body, 1, seed=7, spread=0.1)
+    si = SEGMENT_INDEX
+    bent = truth.clone()
+    # the data: the left forearm (and hand) turned 60 degrees at the elbow
+    from torchmocap.names import JOINT_INDEX
+    el = joint_predictions(truth, body.joints)[0][0, JOINT_INDEX["left_elbow"]]
+    Rz = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, math.radians(60)], dtype=F64))
+    turn = torch.eye(4, dtype=F64)
+    turn[:3, :3], turn[:3, 3] = Rz, el - Rz @ el
+    for s_ in ("left_forearm", "left_hand"):
+        bent[0, si[s_]] = turn @ truth[0, si[s_]]
+    keep = (body.labels != si["left_forearm"]) & (body.labels != si["left_hand"])
+    hull = transform_points(bent, body.points, body.labels)[:, keep]
+    y = joint_predictions(bent, body.joints)[0]
+    w = torch.zeros(1, NUM_JOINTS, dtype=F64)
+    w[0, JOINT_INDEX["left_wrist"]] = w[0, JOINT_INDEX["left_elbow"]] = 50.0
+    # the 5 cm gate rejects the forearm's points, whose nearest hull points are on other segments
+    opt = ICPOptions(max_iterations=40, max_distance=0.05)
+    wrist = JOINT_INDEX["left_wrist"]
+    free = solve_pose(body.points, body.labels, body.joints, hull, init_poses=truth, options=opt)
+    held = solve_pose(body.points, body.labels, body.joints, hull, init_poses=truth, options=opt,
+                      anchors=y, anchor_weights=w)
+    e_free = (joint_predictions(free.poses, body.joints)[1][0, wrist] - y[0, wrist]).norm()
+    e_held = (joint_predictions(held.poses, body.joints)[1][0, wrist] - y[0, wrist]).norm()
+    print(f"wrist error: without anchors {e_free * 1000:.1f} mm, with {e_held * 1000:.1f} mm")
+    assert e_free > 0.1 and e_held < 0.005
+
+
+def test_orientation_prior_holds_the_predicted_orientations():
+    """A heavy prior keeps every segment's orientation at the prior's; none lets the points
+    take them to the truth; and a prior at the truth changes nothing of the exact recovery."""
+    body = procedural_body(2000)
+    truth = _random_pose(body, 1, seed=3)
+    hull = transform_points(truth, body.points, body.labels)
+    init = _perturb(body, truth, seed=8, angle_deg=8, shift=0.02)
+    opt = ICPOptions(max_iterations=60, xtol=1e-10)
+    rot = lambda p, q: roma.rotmat_geodesic_distance(p[..., :3, :3], q[..., :3, :3]).max()  # noqa: E731
+    free = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
+    held = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt,
+                      prior_poses=init, prior_weight=1e7)
+    at_truth = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt,
+                          prior_poses=truth, prior_weight=10.0)
+    print(f"rot err vs truth: free {rot(free.poses, truth):.1e}, at-truth prior {rot(at_truth.poses, truth):.1e}; "
+          f"held vs prior {rot(held.poses, init):.1e} rad")
+    assert rot(free.poses, truth) < 1e-3 and rot(at_truth.poses, truth) < 1e-3
+    assert rot(held.poses, init) < 1e-3 < rot(held.poses, truth)
+
+
+def test_tracker_starts_from_given_poses_and_restarts():
+    """A start pose per frame replaces the centroid alignment; with ``restart`` a frame whose
+    previous pose is far off is solved from its own start pose too."""
+    body = procedural_body(3000, seed=1)
+    model = procedural_body(1500, seed=2)
+    T = 3
+    R = torch.eye(3, dtype=F64).expand(T, S, 3, 3).clone()
+    yaws = [math.radians(100), math.radians(100), math.radians(-80)]  # a half turn between 1 and 2
+    for t, yaw in enumerate(yaws):
+        R[t, 0] = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, yaw], dtype=F64))
+    truth = forward_kinematics(R, torch.tensor([[1.0, -0.5, 0.0]] * T, dtype=F64), body.joints)
+    hull = transform_points(truth, body.points, body.labels)
+    start = _perturb(body, truth, seed=3, angle_deg=5, shift=0.03)
+
+    def heading_err(res):
+        fwd = res.poses[:, 0, :2, 0]
+        h = torch.atan2(fwd[:, 1], fwd[:, 0])
+        return (torch.remainder(h - torch.tensor(yaws, dtype=F64) + math.pi, 2 * math.pi) - math.pi).abs()
+
+    plain = Tracker(model.points, model.labels, model.joints, options=TrackerOptions(constant_velocity=False))
+    res = plain.track(hull, start_poses=start)
+    assert not any("hypotheses" in w for w in res.warnings)  # the start pose was used
+    assert heading_err(res)[:2].max() < math.radians(5)
+    assert heading_err(res)[2] > math.radians(90)  # from the previous pose: lost
+    rs = Tracker(model.points, model.labels, model.joints,
+                 options=TrackerOptions(constant_velocity=False, restart=True)).track(hull, start_poses=start)
+    assert heading_err(rs).max() < math.radians(5)
+    with pytest.raises(ShapeError, match="start_poses"):
+        plain.track(hull, start_poses=start[:2])
+    with pytest.raises(ShapeError, match="anchor_weights"):
+        plain.track(hull, anchors=torch.zeros(T, NUM_JOINTS, 3, dtype=F64))
 
 
 def test_yaw_hypotheses_when_standing_still():

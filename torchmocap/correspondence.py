@@ -9,8 +9,8 @@ Three interchangeable nearest-neighbour backends share one API (:class:`NearestN
   the nearest occupied cell and so one hull point. The lookup is a pure torch gather.
 - ``"brute"``: chunked brute force with :func:`torch.cdist`, on any device (GPU included).
 
-The exact backends (``kdtree``, ``brute``) also answer ``query2``: the two nearest points, which
-the ICP uses to skip re-queries that provably cannot change the neighbour.
+The exact backends (``kdtree``, ``brute``) also answer ``query2`` / ``queryk``: the two (k) nearest
+points, which the ICP uses to skip re-queries that provably cannot change the neighbour.
 
 Convention:
     Point clouds are padded batches in the PyTorch3D style: ``points`` (B, N, 3) with
@@ -141,7 +141,8 @@ class KDTreeNN:
         for b in range(points.shape[0]):
             keep = np.nonzero(mask[b])[0]
             self._maps.append(keep)
-            self._trees.append(cKDTree(pts[b, keep]) if keep.size else None)
+            # sliding-midpoint splits: a third faster to build than median splits, same answers
+            self._trees.append(cKDTree(pts[b, keep], balanced_tree=False) if keep.size else None)
         self._batch = points.shape[0]
         return self
 
@@ -166,22 +167,50 @@ class KDTreeNN:
 
     def query2(self, queries: torch.Tensor, lengths: torch.Tensor | None = None):
         """The two nearest points: dist (B, M, 2) and idx (B, M, 2) (``inf`` / ``-1`` if absent)."""
+        return self.queryk(queries, lengths, 2)
+
+    def queryk(self, queries: torch.Tensor, lengths: torch.Tensor | None = None, k: int = 2):
+        """The k nearest points, nearest first: dist (B, M, k) and idx (B, M, k) (``inf`` / ``-1``
+        if absent)."""
         _check_batch(queries, self._batch, self.name)
         qmask = valid_mask(queries, lengths).cpu().numpy()
         q = queries.detach().cpu().double().numpy()
-        d_np = np.full(qmask.shape + (2,), np.inf)
-        i_np = np.full(qmask.shape + (2,), -1, dtype=np.int64)
+        d_np = np.full(qmask.shape + (k,), np.inf)
+        i_np = np.full(qmask.shape + (k,), -1, dtype=np.int64)
         for b, tree in enumerate(self._trees):
             sel = np.nonzero(qmask[b])[0]
             if tree is None or sel.size == 0:
                 continue
-            d, i = tree.query(q[b, sel], k=2, workers=self.workers)
-            found = np.isfinite(d)
-            d_np[b, sel] = d
-            i_np[b, sel] = np.where(found, self._maps[b][np.minimum(i, len(self._maps[b]) - 1)], -1)
+            d_np[b, sel], i_np[b, sel] = self._query_tree(b, q[b, sel], k)
         dist = torch.from_numpy(d_np).to(device=queries.device, dtype=queries.dtype)
         idx = torch.from_numpy(i_np).to(queries.device)
         return dist, idx
+
+    def _query_tree(self, b: int, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        d, i = self._trees[b].query(q, k=k, workers=self.workers)
+        d, i = d.reshape(q.shape[0], k), i.reshape(q.shape[0], k)
+        found = np.isfinite(d)
+        return d, np.where(found, self._maps[b][np.minimum(i, len(self._maps[b]) - 1)], -1)
+
+    def queryk_packed(self, queries: torch.Tensor, counts: torch.Tensor, k: int = 2):
+        """:meth:`queryk` of packed queries: ``queries`` (K, 3) holds ``counts[b]`` (B,) queries
+        of cloud b after each other (b ascending). Returns dist (K, k) and idx (K, k)."""
+        q = queries.detach().cpu().double().numpy()
+        ends = np.cumsum(counts.cpu().numpy())
+        if ends.shape[0] != self._batch or (ends.shape[0] and ends[-1] != q.shape[0]):
+            raise ShapeError(f"{self.name}: counts {counts.tolist()} do not match {q.shape[0]} queries of batch {self._batch}")
+        d_np = np.full((q.shape[0], k), np.inf)
+        i_np = np.full((q.shape[0], k), -1, dtype=np.int64)
+        start = 0
+        for b, tree in enumerate(self._trees):
+            end = int(ends[b])
+            if tree is not None and end > start:
+                fin = np.isfinite(q[start:end]).all(1)
+                sel = slice(start, end) if fin.all() else start + np.nonzero(fin)[0]
+                d_np[sel], i_np[sel] = self._query_tree(b, q[sel], k)
+            start = end
+        dist = torch.from_numpy(d_np).to(device=queries.device, dtype=queries.dtype)
+        return dist, torch.from_numpy(i_np).to(queries.device)
 
 
 class BruteForceNN:
@@ -217,6 +246,11 @@ class BruteForceNN:
     def query2(self, queries: torch.Tensor, lengths: torch.Tensor | None = None):
         """The two nearest points: dist (B, M, 2) and idx (B, M, 2) (``inf`` / ``-1`` if absent)."""
         return self._query(queries, lengths, 2)
+
+    def queryk(self, queries: torch.Tensor, lengths: torch.Tensor | None = None, k: int = 2):
+        """The k nearest points, nearest first: dist (B, M, k) and idx (B, M, k) (``inf`` / ``-1``
+        if absent)."""
+        return self._query(queries, lengths, k)
 
     def _query(self, queries: torch.Tensor, lengths: torch.Tensor | None, k: int):
         if self._points is None:
@@ -453,7 +487,7 @@ def find_correspondences(
         tgts.append(hull.to(model.dtype).nan_to_num(0.0))
         oks.append(ok2)
         dists.append(d2)
-    src = torch.cat(srcs, 1)
-    ok = torch.cat(oks, 1)
-    tgt = torch.cat(tgts, 1).masked_fill(~ok[..., None], 0.0)
-    return Correspondences(src, tgt, ok.to(model.dtype), torch.cat(dists, 1))
+    if len(srcs) > 1:
+        src, ok, tgt, dist = torch.cat(srcs, 1), torch.cat(oks, 1), torch.cat(tgts, 1), torch.cat(dists, 1)
+    tgt = tgt.masked_fill(~ok[..., None], 0.0)
+    return Correspondences(src, tgt, ok.to(model.dtype), dist)

@@ -11,6 +11,16 @@ where ``z_c(i)`` is the hull point matched to ``x_i`` (:mod:`torchmocap.correspo
 ``q_j`` the rest location of joint j, and (p, c) its proximal and distal segments
 (:data:`torchmocap.names.JOINT_PAIRS`).
 
+Three optional terms go beyond the paper, each for what a visual hull leaves open:
+
+- anchors (``solve_pose(anchors=, anchor_weights=)``): ``sum_j a_j (||R_p q_j + t_p - y_j||^2
+  + ||R_c q_j + t_c - y_j||^2)`` pulls both predictions of joint j towards an observed position
+  ``y_j``, e.g. triangulated 2D landmarks (:mod:`torchmocap.init_pose`);
+- an orientation prior (``prior_poses=, prior_weight=``) towards predicted poses, which holds
+  the twist of limbs between frames;
+- soft hinges (``hinges=``, :mod:`torchmocap.priors`), which keep a knee turning about its
+  flexion axis.
+
 Convention:
     Increments are left-multiplied and rotate about each segment's current centroid ``c_s``
     (the posed centroid of its rest points): a posed point ``y`` moves to
@@ -30,11 +40,18 @@ and Levenberg–Marquardt damping; a step is kept only when it lowers F for the 
 
 With an exact backend (k-d tree, brute force) the model->hull neighbours are cached between
 iterations and only re-queried for points that may have changed neighbour (a provable bound
-from the two nearest distances, ``ICPOptions.cache_nn``); late iterations re-query 15-20 % of
-the points.
+from the three nearest hull points, ``ICPOptions.cache_nn``); late iterations re-query about
+3 % of the points.
+
+Inside :func:`solve_pose` everything that stays fixed during a solve (index tensors, the
+feature-to-block map, the joint Jacobian layout) is built once (``_Model``), and all posed
+quantities (points, their offsets from the segment centroids, centroids, joint predictions,
+lever arms, normals) come from one matrix product per evaluated pose; the posed points of an
+accepted step are reused by the next iteration.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Sequence
@@ -63,6 +80,7 @@ __all__ = [
     "residuals",
     "jacobian",
     "normal_equations",
+    "anchor_terms",
     "apply_increment",
     "transform_points",
     "joint_predictions",
@@ -114,9 +132,9 @@ class ICPOptions:
     """... or when the relative decrease of F falls below this."""
     cache_nn: bool = True
     """Re-query a model point's neighbour only when it may have changed: with exact backends
-    (kdtree, brute) the two nearest hull points are kept, and the neighbour provably stays
-    the same while the point has moved less than half their distance gap. Same results, fewer
-    queries."""
+    (kdtree, brute) the three nearest hull points are kept; the nearer of the first two
+    provably stays the nearest while it is nearer than the third one's distance less the
+    distance moved. Same results, fewer queries."""
 
     def __post_init__(self) -> None:
         if self.max_iterations < 0:
@@ -197,9 +215,10 @@ def transform_points(poses: torch.Tensor, points: torch.Tensor, labels: torch.Te
     Returns:
         (B, M, 3) posed points.
     """
-    R = poses[..., :3, :3].index_select(1, labels)
-    t = poses[..., :3, 3].index_select(1, labels)
-    return torch.einsum("bmij,mj->bmi", R, points.to(poses.dtype)) + t
+    p = points.to(poses.dtype)
+    A = poses[..., :3, :].index_select(1, labels)  # (B, M, 3, 4): [R | t] of each point's segment
+    # column by column (elementwise): much faster than a batched product of 3 x 3 matrices
+    return A[..., 0] * p[:, 0:1] + A[..., 1] * p[:, 1:2] + A[..., 2] * p[:, 2:3] + A[..., 3]
 
 
 def joint_predictions(
@@ -231,6 +250,29 @@ def _posed_centroids(poses: torch.Tensor, centroids: torch.Tensor) -> torch.Tens
     return torch.einsum("bsij,sj->bsi", poses[..., :3, :3], centroids.to(poses.dtype)) + poses[..., :3, 3]
 
 
+def _rotvec_to_rotmat(rv: torch.Tensor, epsilon: float = 1e-6) -> torch.Tensor:
+    """:func:`roma.rotvec_to_rotmat` (Rodrigues; first order below ``epsilon``) in fewer ops,
+    with the same arithmetic (bit-identical)."""
+    theta = torch.linalg.vector_norm(rv, dim=-1, keepdim=True)  # (..., 1)
+    k = rv / theta.clamp(min=epsilon)
+    s, omc = torch.sin(theta), 1 - torch.cos(theta)
+    kkc = (k[..., :, None] * k[..., None, :]) * omc[..., None]  # (..., 3, 3)
+    dg = kkc.diagonal(dim1=-2, dim2=-1)  # (xxc, yyc, zzc)
+    a, b = _DIAG_AB.to(rv.device).unbind(0)
+    diag = (1 - dg.index_select(-1, a)) - dg.index_select(-1, b)  # 1 - yyc - zzc, 1 - xxc - zzc, 1 - xxc - yyc
+    R = kkc + _skew(k * s)
+    R.diagonal(dim1=-2, dim2=-1).copy_(diag)
+    small = theta[..., None] < epsilon
+    if bool(small.any()):
+        first = _skew(rv) + torch.eye(3, dtype=rv.dtype, device=rv.device)
+        R = torch.where(small, first, R)
+    return R
+
+
+_DIAG_AB = torch.tensor([[1, 0, 0], [2, 2, 1]])
+_SKEW_IDX = torch.tensor([6, 5, 1, 2, 6, 3, 4, 0, 6])  # into (x, y, z, -x, -y, -z, 0)
+
+
 def apply_increment(poses: torch.Tensor, delta: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
     """Compose a left-multiplied increment rotating about ``centers``.
 
@@ -242,22 +284,21 @@ def apply_increment(poses: torch.Tensor, delta: torch.Tensor, centers: torch.Ten
     Returns:
         (B, S, 4, 4) ``[E, c - E c + dt] @ poses`` with ``E = exp(dr)``.
     """
-    E = roma.rotvec_to_rotmat(delta[..., :3].to(poses.dtype))
-    c = centers.to(poses.dtype)
-    inc_t = c - torch.einsum("bsij,bsj->bsi", E, c) + delta[..., 3:].to(poses.dtype)
-    R = E @ poses[..., :3, :3]
-    t = torch.einsum("bsij,bsj->bsi", E, poses[..., :3, 3]) + inc_t
-    out = torch.zeros_like(poses)
-    out[..., :3, :3] = R
-    out[..., :3, 3] = t
-    out[..., 3, 3] = 1
-    return out
+    dt = poses.dtype
+    E = _rotvec_to_rotmat(delta[..., :3].to(dt))
+    c = centers.to(dt)
+    top = E @ torch.cat([poses[..., :3, :], c[..., None]], -1)  # [E R | E t | E c]
+    inc_t = (c - top[..., 4]) + delta[..., 3:].to(dt)
+    t = top[..., 3] + inc_t
+    bottom = torch.zeros(4, dtype=dt, device=poses.device)
+    bottom[3] = 1
+    return torch.cat([torch.cat([top[..., :3], t[..., None]], -1), bottom.expand(*poses.shape[:-2], 1, 4)], -2)
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(v[..., 0])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return torch.stack([z, -w, y, w, z, -x, -y, x, z], dim=-1).reshape(*v.shape[:-1], 3, 3)
+    """(..., 3, 3) cross-product matrices of v (..., 3)."""
+    vv = torch.cat([v, -v, torch.zeros_like(v[..., :1])], -1)
+    return vv.index_select(-1, _SKEW_IDX.to(v.device)).reshape(*v.shape[:-1], 3, 3)
 
 
 def _joint_weights(w_G: float, joint_weights: torch.Tensor | None, J: int, like: torch.Tensor) -> torch.Tensor:
@@ -371,6 +412,208 @@ def jacobian(
     return torch.cat([Jp.reshape(B, 3 * P, 6 * S), Jj.reshape(B, 3 * J, 6 * S)], dim=1)
 
 
+@functools.lru_cache(maxsize=None)
+def _constants():
+    """Fixed tensors of :func:`_normal_eq` (CPU, float64): feature indices fi, fk (22,), the map
+    L (43, 22) of per-segment feature sums to (6 x 6 block, gradient, cost), and the map of a
+    lever arm u to ``[-skew(u), I]``: Ku (3, 18) and Ki (18,). Ordinary tensors even when first
+    called in inference mode (they are cached)."""
+    with torch.inference_mode(False):
+        return _build_constants()
+
+
+def _build_constants():
+    f64 = torch.float64
+    # Pair features (rows of X = [1, d, e]): products X[fi] * (w X)[fk]
+    pairs_f = [(0, 0)] + [(0, 1 + k) for k in range(3)] + [(0, 4 + k) for k in range(3)]
+    pairs_f += [(1 + i, 1 + k) for i in range(3) for k in range(i, 3)]  # d d^T (upper)
+    cr = [(1, 2), (2, 1), (2, 0), (0, 2), (0, 1), (1, 0)]  # (d x e)_x = dy ez - dz ey, ...
+    pairs_f += [(1 + a, 4 + b) for a, b in cr]
+    pairs_f += [(4 + k, 4 + k) for k in range(3)]
+    col = {p: n for n, p in enumerate(pairs_f)}
+    fi = torch.tensor([a for a, _ in pairs_f])
+    fk = torch.tensor([b for _, b in pairs_f])
+
+    def dd(i, k):
+        return col[(1 + min(i, k), 1 + max(i, k))]
+
+    skew = ((0, 1, 2, -1), (0, 2, 1, 1), (1, 0, 2, 1), (1, 2, 0, -1), (2, 0, 1, -1), (2, 1, 0, 1))  # skew(v)[i, k] = sgn v[.]
+    L = torch.zeros(43, len(pairs_f), dtype=f64)
+    Hv = L[:36].view(6, 6, -1)
+    for i in range(3):
+        for k in range(3):
+            if i == k:  # Hrr = tr(Sdd) I - Sdd
+                for n in range(3):
+                    if n != i:
+                        Hv[i, i, dd(n, n)] += 1
+            else:
+                Hv[i, k, dd(i, k)] -= 1
+        Hv[3 + i, 3 + i, 0] = 1  # Htt = W I
+    for (i, k, v, sgn) in skew:
+        Hv[i, 3 + k, 1 + v] = sgn  # Hrt = skew(Sd)
+        Hv[3 + k, i, 1 + v] = sgn  # its transpose
+    for k in range(3):
+        L[36 + k, col[(1 + cr[2 * k][0], 4 + cr[2 * k][1])]] = 1  # d x e
+        L[36 + k, col[(1 + cr[2 * k + 1][0], 4 + cr[2 * k + 1][1])]] = -1
+        L[39 + k, col[(0, 4 + k)]] = 1  # e
+        L[42, col[(4 + k, 4 + k)]] = 1  # e.e
+    K = torch.zeros(3, 3, 6, dtype=f64)
+    for (i, k, v, sgn) in skew:
+        K[v, i, k] = -sgn
+    Ki = torch.cat([torch.zeros(3, 3, dtype=f64), torch.eye(3, dtype=f64)], 1).reshape(18)
+    return fi, fk, L, K.reshape(3, 18), Ki
+
+
+class _Model:
+    """What stays fixed during one solve: the model, the joint pairs and index / selection tensors.
+
+    Every posed quantity of the solver is ``[R_s | t_s] (v, h)`` for a rest vector ``v`` of one
+    segment s (``h = 1`` for a point, 0 for a direction): posed points, their offsets from the
+    posed centroids ``R (x - c)``, the centroids, the joint predictions and their lever arms,
+    optionally the normals. :meth:`pose` evaluates them all with one (3, 4S) x (4S, C) product.
+
+    Args:
+        points: (M, 3) rest points (float64).
+        labels: (M,) segment of each point.
+        joints: (J, 3) rest joints.
+        pairs: (J, 2) joint segment pairs.
+        jw: (J,) effective joint weights (float64).
+        centroids: (S, 3) rest centroids.
+        S: number of segments.
+        normals: (M, 3) rest model normals (float64), optional.
+    """
+
+    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None):
+        f64 = torch.float64
+        dev = points.device
+        M = self.M = points.shape[0]
+        self.labels, self.S = labels, S
+        self.pairs, self.jw = pairs, jw
+        c = centroids.to(f64)
+        J = self.J = pairs.shape[0]
+        self.pc = torch.cat([pairs[:, 0], pairs[:, 1]])  # (2J,) proximal then distal segments
+        q2 = torch.cat([joints, joints]).to(f64)  # (2J, 3)
+        sr = torch.arange(S, device=dev)
+        parts = [  # (rest vectors, homogeneous coordinate, segments)
+            (points, 1.0, labels),
+            (points - c.index_select(0, labels), 0.0, labels),
+            (c, 1.0, sr),
+            (q2, 1.0, self.pc),
+            (q2 - c.index_select(0, self.pc), 0.0, self.pc),
+        ]
+        if normals is not None:
+            parts.append((normals, 0.0, labels))
+        C = sum(v.shape[0] for v, _, _ in parts)
+        vh = torch.cat([torch.cat([v, torch.full_like(v[:, :1], h)], 1) for v, h, _ in parts])  # (C, 4)
+        seg = torch.cat([s for _, _, s in parts])
+        G = torch.zeros(S, 4, C, dtype=f64, device=dev)
+        G[seg, :, torch.arange(C, device=dev)] = vh
+        self.G = G.view(4 * S, C)
+        o = [0]
+        for v, _, _ in parts:
+            o.append(o[-1] + v.shape[0])
+        self.s_posed, self.s_d, self.s_cen, self.s_pred, self.s_u = (slice(o[i], o[i + 1]) for i in range(5))
+        self.s_normals = slice(o[5], o[6]) if normals is not None else None
+        self.onehotT = torch.zeros(M, S, dtype=f64, device=dev).scatter_(1, labels[:, None], 1.0)
+        self.ones = torch.ones(1, 1, M, dtype=f64, device=dev)
+        fi, fk, L, Ku, Ki = _constants()
+        self.fi, self.fk, self.L = fi.to(dev), fk.to(dev), L.to(dev)
+        self.Ku, self.Ki = Ku.to(dev), Ki.to(dev)
+        self.eyeS = torch.eye(S, dtype=f64, device=dev)[:, None, :, None]  # (S, 1, S, 1)
+        jr = torch.arange(J, device=dev)
+        # rows of the dense (J * S) x 18 joint Jacobian table touched by each of the 2J predictions
+        self.jrow = torch.cat([jr * S + pairs[:, 0], jr * S + pairs[:, 1]])
+        self.arow = torch.arange(2 * J, device=dev) * S + self.pc  # anchors: one row block per prediction
+        self.sign = torch.cat([torch.ones(J, dtype=f64, device=dev), -torch.ones(J, dtype=f64, device=dev)])[:, None]
+        self.wrow = jw.repeat_interleave(3)  # (3J,)
+
+    def pose(self, poses: torch.Tensor) -> torch.Tensor:
+        """(B, 3, C) all posed vectors at ``poses`` (B, S, 4, 4) float64 (see the class)."""
+        B, S = poses.shape[:2]
+        A = poses[..., :3, :].permute(0, 2, 1, 3).reshape(B, 3, 4 * S)
+        return A @ self.G
+
+    def centers(self, Y):
+        return Y[:, :, self.s_cen].transpose(1, 2)
+
+    def predictions(self, Y):
+        return Y[:, :, self.s_pred].transpose(1, 2)
+
+    def joint_jacobian(self, u: torch.Tensor, rows: torch.Tensor, sign: torch.Tensor | None) -> torch.Tensor:
+        """Dense Jacobian of the 2J predictions with lever arms ``u`` (B, 2J, 3).
+
+        With ``sign`` (2J, 1): the joint residuals ``a_p - a_c``, (B, 3J, 6S); without: one
+        residual per prediction (anchors), (B, 6J, 6S).
+        """
+        B, K = u.shape[:2]
+        blk = u @ self.Ku + self.Ki  # (B, K, 18): [-skew(u), I]
+        if sign is not None:
+            blk = blk * sign
+        n = (K if sign is None else self.J) * self.S  # table rows: S per joint (or per prediction)
+        Jd = torch.zeros(B, n, 18, dtype=u.dtype, device=u.device).index_copy_(1, rows, blk)
+        return Jd.reshape(B, n // self.S, self.S, 3, 6).transpose(2, 3).reshape(B, 3 * (n // self.S), 6 * self.S)
+
+
+def _pair_rows(m: _Model, Y, src, in_order):
+    """Posed points y (B, 3, P) and offsets d (B, 3, P) of the pairs' model points."""
+    if in_order:
+        return Y[:, :, m.s_posed], Y[:, :, m.s_d]
+    idx = src[:, None, :].expand(-1, 3, -1)
+    return torch.gather(Y[:, :, m.s_posed], 2, idx), torch.gather(Y[:, :, m.s_d], 2, idx)
+
+
+def _normal_eq(m: _Model, Y, corr: Correspondences, tgt_t, w_H: float, in_order: bool):
+    """:func:`normal_equations` from precomputed parts (all float64).
+
+    Args:
+        m: the solve's :class:`_Model`.
+        Y: (B, 3, C) :meth:`_Model.pose` at the current poses.
+        corr: correspondences (weight float64).
+        tgt_t: (B, 3, P) their targets, transposed (float64).
+        w_H: point weight.
+        in_order: the pairs are the model points in order (``corr.src`` is ``arange(M)``).
+    """
+    B, S = Y.shape[0], m.S
+    f64 = torch.float64
+    y, d = _pair_rows(m, Y, corr.src, in_order)
+    P = y.shape[2]
+    if in_order:
+        ones, OHt = m.ones.expand(B, 1, P), m.onehotT
+    else:
+        seg = m.labels.index_select(0, corr.src.reshape(-1)).reshape(B, P, 1)
+        ones = torch.ones(B, 1, P, dtype=f64, device=Y.device)
+        OHt = torch.zeros(B, P, S, dtype=f64, device=Y.device).scatter_(2, seg, 1.0)
+    X = torch.cat([ones, d, y - tgt_t], 1)  # (B, 7, P): 1, d, e
+    Xw = X * (corr.weight if w_H == 1 else w_H * corr.weight)[:, None, :]
+    F = X.index_select(1, m.fi) * Xw.index_select(1, m.fk)  # (B, 22, P)
+    out = m.L @ (F @ OHt)  # (B, 43, S)
+    JtJ = (out[:, :36].transpose(1, 2).reshape(B, S, 6, 1, 6) * m.eyeS).reshape(B, 6 * S, 6 * S)
+    g = out[:, 36:42].transpose(1, 2).reshape(B, 6 * S)
+    cost = out[:, 42].sum(-1)
+    J = m.J
+    if J:
+        pred = m.predictions(Y)
+        Jd = m.joint_jacobian(Y[:, :, m.s_u].transpose(1, 2), m.jrow, m.sign)  # (B, 3J, 6S)
+        r = (pred[:, :J] - pred[:, J:]).reshape(B, 3 * J, 1)
+        JdW = (Jd * m.wrow[:, None]).transpose(1, 2)
+        JtJ = torch.baddbmm(JtJ, JdW, Jd)
+        g = torch.baddbmm(g[..., None], JdW, r)[..., 0]
+        cost = cost + (m.wrow * r[..., 0] * r[..., 0]).sum(-1)
+    return JtJ, g, cost
+
+
+def _anchor_eq(m: _Model, Y, anchors, anchor_weights):
+    """:func:`anchor_terms` from precomputed parts (float64)."""
+    B = Y.shape[0]
+    J = m.J
+    pred = m.predictions(Y)
+    Ja = m.joint_jacobian(Y[:, :, m.s_u].transpose(1, 2), m.arow, None)  # (B, 6J, 6S)
+    r = (pred - torch.cat([anchors, anchors], 1)).reshape(B, 6 * J, 1)
+    w = torch.cat([anchor_weights, anchor_weights], 1).repeat_interleave(3, dim=1)  # (B, 6J)
+    JaW = (Ja * w[..., None]).transpose(1, 2)
+    return JaW @ Ja, (JaW @ r)[..., 0], (w * r[..., 0] * r[..., 0]).sum(-1)
+
+
 def normal_equations(
     poses: torch.Tensor,
     points: torch.Tensor,
@@ -404,75 +647,75 @@ def normal_equations(
     J = pairs.shape[0]
     P64 = poses.to(f64)
     jw = _joint_weights(1.0, joint_weights, J, P64)
-    centers = _posed_centroids(P64, centroids)
-    if posed is None:
-        posed = transform_points(P64, points, labels)
-    y = _gather_rows(posed.to(f64), corr.src)  # (B, P, 3)
-    seg = labels.index_select(0, corr.src.reshape(-1)).reshape(corr.src.shape)
-    d = y - _gather_rows(centers, seg)
-    e = y - corr.tgt.to(f64)
-    w = (w_H * corr.weight.to(f64))[..., None]
-    feats = torch.cat(
-        [
-            w,
-            w * d,
-            (w[..., None] * d[..., :, None] * d[..., None, :]).reshape(*d.shape[:-1], 9),
-            w * e,
-            w * torch.cross(d, e, dim=-1),
-            w * (e * e).sum(-1, keepdim=True),
-        ],
-        dim=-1,
-    )  # (B, P, 20)
-    # Per-segment sums as a one-hot batched product: index_add_/scatter_add_ with few, sorted
-    # destination rows serialise on the CPU's threads (10-100x slower).
-    onehot = torch.zeros(B, S, seg.shape[1], dtype=f64, device=dev).scatter_(1, seg[:, None, :], 1.0)
-    stats = torch.bmm(onehot, feats)  # (B, S, 20)
-    W, Sd, Sdd = stats[..., 0], stats[..., 1:4], stats[..., 4:13].reshape(B, S, 3, 3)
-    Se, Sde, See = stats[..., 13:16], stats[..., 16:19], stats[..., 19]
-    eye = torch.eye(3, dtype=f64, device=dev)
-    tr = Sdd.diagonal(dim1=-2, dim2=-1).sum(-1)
-    Hrr = tr[..., None, None] * eye - Sdd
-    Hrt = _skew(Sd)
-    Htt = W[..., None, None] * eye
-    Hs = torch.cat([torch.cat([Hrr, Hrt], -1), torch.cat([Hrt.transpose(-1, -2), Htt], -1)], -2)
+    m = _Model(points.to(f64), labels, joints, pairs, jw, centroids, S)
+    Y = m.pose(P64)
+    if posed is not None:
+        Y = Y.clone()
+        Y[:, :, m.s_posed] = posed.to(f64).transpose(1, 2)
+    P = corr.src.shape[1]
+    in_order = P == m.M and torch.equal(corr.src, torch.arange(P, device=dev).expand(B, P))
+    c = Correspondences(corr.src, corr.tgt.to(f64), corr.weight.to(f64), corr.dist)
+    return _normal_eq(m, Y, c, c.tgt.transpose(1, 2), w_H, in_order)
+
+
+def anchor_terms(
+    poses: torch.Tensor,
+    joints: torch.Tensor,
+    pairs: torch.Tensor,
+    centroids: torch.Tensor,
+    anchors: torch.Tensor,
+    anchor_weights: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gauss–Newton contributions of the anchor term (observed joint positions).
+
+    ``A = sum_j a_j (||R_p q_j + t_p - y_j||^2 + ||R_c q_j + t_c - y_j||^2)``: both segments'
+    predictions of joint j are pulled towards an observed position ``y_j`` (e.g. triangulated
+    2D landmarks), with weight ``a_j`` (0: no observation). In the parameterisation of
+    :func:`apply_increment`.
+
+    Args:
+        poses: (B, S, 4, 4) current poses.
+        joints: (J, 3) rest joints q.
+        pairs: (J, 2) (proximal, distal) segments.
+        centroids: (S, 3) rest centroids.
+        anchors: (B, J, 3) observed joint positions y.
+        anchor_weights: (B, J) weights a (>= 0).
+
+    Returns:
+        JtJ (B, 6S, 6S), Jtr (B, 6S) and cost (B,), float64.
+    """
+    B, S = poses.shape[:2]
+    f64 = torch.float64
+    dev = poses.device
+    P64 = poses.to(f64)
+    J = pairs.shape[0]
+    centers = _posed_centroids(P64, centroids.to(f64))
+    a_p, a_c = joint_predictions(P64, joints, pairs)
+    y = anchors.to(f64)
+    w = anchor_weights.to(f64)
     blocks = torch.zeros(B, S, S, 6, 6, dtype=f64, device=dev)
-    sr = torch.arange(S, device=dev)
-    blocks[:, sr, sr] = Hs
-    g = torch.cat([Sde, Se], -1)  # (B, S, 6)
-    cost = See.sum(-1)
-    if J:
-        a_p, a_c = joint_predictions(P64, joints, pairs)
-        u_p = a_p - centers[:, pairs[:, 0]]
-        u_c = a_c - centers[:, pairs[:, 1]]
-        eyej = eye.expand(B, J, 3, 3)
-        Jp = torch.cat([-_skew(u_p), eyej], -1)  # (B, J, 3, 6)
-        Jc = -torch.cat([-_skew(u_c), eyej], -1)
-        r = a_p - a_c
-        wj = jw[None, :, None, None]
-        p, c = pairs[:, 0], pairs[:, 1]
-        Bi = torch.arange(B, device=dev)[:, None].expand(B, J)
-        pe, ce = p[None].expand(B, J), c[None].expand(B, J)
-        blocks.index_put_((Bi, pe, pe), wj * Jp.transpose(-1, -2) @ Jp, accumulate=True)
-        blocks.index_put_((Bi, ce, ce), wj * Jc.transpose(-1, -2) @ Jc, accumulate=True)
-        blocks.index_put_((Bi, pe, ce), wj * Jp.transpose(-1, -2) @ Jc, accumulate=True)
-        blocks.index_put_((Bi, ce, pe), wj * Jc.transpose(-1, -2) @ Jp, accumulate=True)
-        g.index_put_((Bi, pe), (wj[..., 0] * torch.einsum("bjki,bjk->bji", Jp, r)), accumulate=True)
-        g.index_put_((Bi, ce), (wj[..., 0] * torch.einsum("bjki,bjk->bji", Jc, r)), accumulate=True)
-        cost = cost + (jw[None] * (r * r).sum(-1)).sum(-1)
-    JtJ = blocks.permute(0, 1, 3, 2, 4).reshape(B, 6 * S, 6 * S)
-    return JtJ, g.reshape(B, 6 * S), cost
+    g = torch.zeros(B, S, 6, dtype=f64, device=dev)
+    cost = torch.zeros(B, dtype=f64, device=dev)
+    eye = torch.eye(3, dtype=f64, device=dev).expand(B, J, 3, 3)
+    Bi = torch.arange(B, device=dev)[:, None].expand(B, J)
+    for k in (0, 1):
+        a = a_p if k == 0 else a_c
+        seg = pairs[:, k]
+        Jk = torch.cat([-_skew(a - centers[:, seg]), eye], -1)  # (B, J, 3, 6)
+        r = a - y
+        se = seg[None].expand(B, J)
+        blocks.index_put_((Bi, se, se), w[..., None, None] * Jk.transpose(-1, -2) @ Jk, accumulate=True)
+        g.index_put_((Bi, se), w[..., None] * torch.einsum("bjki,bjk->bji", Jk, r), accumulate=True)
+        cost = cost + (w * (r * r).sum(-1)).sum(-1)
+    return blocks.permute(0, 1, 3, 2, 4).reshape(B, 6 * S, 6 * S), g.reshape(B, 6 * S), cost
 
 
-def _objective(poses, points, labels, corr, joints, pairs, w_H, jw) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cost F (B,) and point sum of squares (B,) of fixed pairs at ``poses`` (float64)."""
-    B = poses.shape[0]
-    posed = transform_points(poses, points, labels)
-    y = _gather_rows(posed, corr.src)
-    e2 = ((y - corr.tgt.to(poses.dtype)) ** 2).sum(-1) * corr.weight.to(poses.dtype)
-    a_p, a_c = joint_predictions(poses, joints, pairs)
-    g2 = ((a_p - a_c) ** 2).sum(-1)
-    pts = e2.sum(-1)
-    return w_H * pts + (jw[None] * g2).sum(-1), pts
+def anchor_cost(poses, joints, pairs, anchors, anchor_weights) -> torch.Tensor:
+    """The anchor term A (B,) of :func:`anchor_terms` at ``poses`` (float64)."""
+    a_p, a_c = joint_predictions(poses.to(torch.float64), joints, pairs)
+    y = anchors.to(torch.float64)
+    w = anchor_weights.to(torch.float64)
+    return (w * (((a_p - y) ** 2).sum(-1) + ((a_c - y) ** 2).sum(-1))).sum(-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -493,48 +736,80 @@ def _locality_order(points: torch.Tensor, labels: torch.Tensor, cell: float = 0.
 class _NNCache:
     """Model->hull neighbours kept between ICP iterations (exact; see ``ICPOptions.cache_nn``).
 
-    After a two-nearest query at position ``y0`` with distances ``d1 <= d2``, a point now at
-    ``y`` with ``|y - y0| = m`` is at most ``d1 + m`` from the old neighbour and at least
-    ``d2 - m`` from every other hull point, so the neighbour cannot change while
-    ``2 m < d2 - d1``. Only the other points are queried again.
+    After a three-nearest query at position ``y0`` (neighbours ``n1``, ``n2``, third distance
+    ``d3``), every hull point but ``n1`` and ``n2`` is at least ``d3 - m`` from a point now at
+    ``y`` with ``|y - y0| = m``. So ``n1`` stays the nearest while ``|y - n1| < |y - n2|`` and
+    ``|y - n1| < d3 - m``, and ``n2`` has become the nearest while ``|y - n2| < |y - n1|`` and
+    ``|y - n2| < d3 - m`` (both less a rounding margin). Only the other points are queried again.
     """
 
     def __init__(self) -> None:
-        self.pos: torch.Tensor | None = None
-        self.idx: torch.Tensor | None = None
-        self.gap: torch.Tensor | None = None
+        self.pos: torch.Tensor | None = None  # (B, M, 3) positions of the last queries
+        self.nb: torch.Tensor | None = None  # (B, 2, M) the two nearest hull points there (-1: none)
+        self.third: torch.Tensor | None = None  # (B, M) d3 there (inf: no third point; nan: no neighbour)
         self.queries = 0  # points queried, for benchmarks
 
     def lookup(self, nn, q: torch.Tensor, hull: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, M, _ = q.shape
+        N = hull.shape[1]
+        h = hull.to(q.dtype).reshape(-1, 3)
         if self.pos is None:
-            need = torch.ones(B, M, dtype=torch.bool, device=q.device)
+            self.ones3 = torch.ones(3, dtype=q.dtype, device=q.device)
+
+        def norm(v):  # row norms of (..., 3); a product is faster than a reduction over 3
+            return ((v * v) @ self.ones3).sqrt()
+
+        if self.pos is None:
             self.pos = q.clone()
-            self.idx = torch.full((B, M), -1, dtype=torch.long, device=q.device)
-            self.gap = torch.zeros(B, M, dtype=q.dtype, device=q.device)
+            self.nb = torch.full((B, 2, M), -1, dtype=torch.long, device=q.device)
+            self.third = torch.full((B, M), math.nan, dtype=q.dtype, device=q.device)
+            self.base = (torch.arange(B, device=q.device) * N)[:, None, None]
+            dist = torch.full((B, M), math.inf, dtype=q.dtype, device=q.device)
+            need = torch.ones(B, M, dtype=torch.bool, device=q.device)
         else:
-            need = 2 * (q - self.pos).norm(dim=-1) >= self.gap
-        counts = need.sum(1)
-        m = int(counts.max()) if M else 0
-        if m > 0:
-            self.queries += int(counts.sum())
-            # Compact the points to re-query to the front of each row (stable order).
+            near = h.index_select(0, (self.nb.clamp(min=0) + self.base).reshape(-1)).reshape(B, 2, M, 3)
+            d12 = norm(near - q[:, None])  # (B, 2, M)
+            if self.missing:
+                d12 = torch.where(self.nb >= 0, d12, math.inf)
+            a, b = d12[:, 0], d12[:, 1]
+            lo, hi = torch.minimum(a, b), torch.maximum(a, b)  # nan propagates (and then compares false)
+            # rounding of the distances
+            tol = 16 * torch.finfo(q.dtype).eps * ((float(q.abs().amax()) if q.numel() else 0.0) + 1)
+            bound = self.third - norm(q - self.pos) - tol
+            # the nearer of n1, n2 is the nearest hull point (n2: the pair swaps)
+            ok = (hi - lo > tol) & (lo < bound)  # nan / inf compare false
+            swap = ok & (b < a)
+            if bool(swap.any()):
+                self.nb = torch.where(swap[:, None], self.nb.flip(1), self.nb)
+            dist = lo
+            need = ~ok
+        flat = need.reshape(-1).nonzero()[:, 0]  # (K,) row-major: grouped by sample
+        K = flat.shape[0]
+        if K == 0:
+            return dist, self.nb[:, 0]
+        self.queries += K
+        qf = q.reshape(-1, 3).index_select(0, flat)
+        if hasattr(nn, "queryk_packed"):
+            d3, i3 = nn.queryk_packed(qf, need.sum(1), 3)  # (K, 3)
+        else:  # padded: the points to re-query compacted to the front of each row (stable order)
+            counts = need.sum(1)
+            m = int(counts.max())
             sel = torch.argsort((~need).to(torch.int8), dim=1, stable=True)[:, :m]
-            d2, i2 = nn.query2(_gather_rows(q, sel), counts)
+            d3, i3 = nn.queryk(_gather_rows(q, sel), counts, 3)
             real = torch.arange(m, device=q.device)[None] < counts[:, None]
-            # Padded slots write to a spare column M that is dropped.
-            tgt = torch.where(real, sel, torch.full_like(sel, M))
-            pos = torch.cat([self.pos, self.pos[:, :1]], 1)
-            idx = torch.cat([self.idx, self.idx[:, :1]], 1)
-            gap = torch.cat([self.gap, self.gap[:, :1]], 1)
-            pos.scatter_(1, tgt[..., None].expand(-1, -1, 3), _gather_rows(q, sel))
-            idx.scatter_(1, tgt, i2[..., 0])
-            g = d2[..., 1] - d2[..., 0]
-            gap.scatter_(1, tgt, torch.where(torch.isnan(g), torch.zeros_like(g), g))
-            self.pos, self.idx, self.gap = pos[:, :M], idx[:, :M], gap[:, :M]
-        near = _gather_rows(hull.to(q.dtype), self.idx.clamp(min=0))
-        dist = torch.where(self.idx >= 0, (near - q).norm(dim=-1), torch.full_like(q[..., 0], math.inf))
-        return dist, self.idx
+            d3, i3 = d3[real], i3[real]  # (K, 3), row-major like ``flat``
+        found = i3[:, 0] >= 0
+        bm = torch.div(flat, M, rounding_mode="floor")
+        self.pos.view(-1, 3).index_copy_(0, flat, qf)
+        nb = self.nb.view(B, 2 * M)  # n1 of the sample's points, then n2
+        nb.index_put_((bm, flat - bm * M), i3[:, 0])
+        nb.index_put_((bm, flat - bm * M + M), i3[:, 1])
+        self.missing = bool((self.nb < 0).any())
+        self.third.view(-1).index_copy_(0, flat, torch.where(found, d3[:, 2].to(q.dtype), math.nan))
+        near = h.index_select(0, i3[:, 0].clamp(min=0) + bm * N)
+        dist = dist.contiguous()
+        dist.view(-1).index_copy_(0, flat, torch.where(found, norm(near - qf), math.inf))
+        return dist, self.nb[:, 0]
 
 
 def _check_model(points, labels, joints, model_normals, num_segments):
@@ -567,6 +842,11 @@ def solve_pose(
     pairs: Sequence[Sequence[int]] | torch.Tensor | None = None,
     options: ICPOptions | None = None,
     nn: NearestNeighbor | None = None,
+    anchors: torch.Tensor | None = None,
+    anchor_weights: torch.Tensor | None = None,
+    prior_poses: torch.Tensor | None = None,
+    prior_weight: float = 0.0,
+    hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> PoseSolution:
     """Fit the articulated model to B hull point sets (batched soft-joint articulated ICP).
 
@@ -584,10 +864,35 @@ def solve_pose(
         options: :class:`ICPOptions`.
         nn: a backend already built on ``hull`` / ``lengths`` (skips the build); default a new
             ``options.nn`` backend.
+        anchors: (B, J, 3) observed joint positions (e.g. triangulated landmarks), optional:
+            adds the anchor term of :func:`anchor_terms` to F.
+        anchor_weights: (B, J) weights of the anchors (0: not observed); required with
+            ``anchors``.
+        prior_poses: (B, S, 4, 4) predicted poses (e.g. from the previous frames), optional:
+            adds ``prior_weight * sum_s |log(R_s R_s,prior^T)|^2`` (radians squared) to F, a
+            temporal prior on each segment's orientation that holds what the points leave
+            free (a limb's twist about its long axis). Gauss–Newton uses the first-order
+            Jacobian (identity) of that residual; every step is still checked on the exact F.
+        prior_weight: its weight (per rad², in units of one point pair's squared metres).
+        hinges: soft hinges ``(pairs (K, 2) long, axes (K, 3) rest coordinates, weights (K,))``,
+            optional: adds :func:`torchmocap.priors.hinge_cost` to F (e.g. the knees, which the
+            surface lets twist).
 
     Returns:
         :class:`PoseSolution`; poses in ``points.dtype`` on ``hull.device``.
     """
+    # The solver's tensors are intermediate values that nothing differentiates: inference mode
+    # skips the autograd bookkeeping of its ~2000 small ops per frame (about 10 % faster on the
+    # CPU). The returned tensors are cloned out of it (ordinary tensors).
+    args = dict(locals())
+    with torch.inference_mode():
+        sol = _solve_pose(**args)
+    return PoseSolution(*(x.clone() for x in sol))
+
+
+def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_normals, hull_normals, joint_weights,
+                pairs, options, nn, anchors, anchor_weights, prior_poses, prior_weight, hinges) -> PoseSolution:
+    """:func:`solve_pose` (its body, run in inference mode)."""
     opt = options or ICPOptions()
     check_shape(hull, ["B", "N", "3"], "hull")
     B = hull.shape[0]
@@ -627,18 +932,72 @@ def solve_pose(
     if nn is None:
         kw = {"voxel_size": opt.voxel_size} if opt.nn == "voxel" else {}
         nn = make_nn(opt.nn, **kw).build(hull, lengths)
-    cache = _NNCache() if (opt.cache_nn and hasattr(nn, "query2")) else None
+    cache = _NNCache() if (opt.cache_nn and hasattr(nn, "queryk")) else None
+    if anchors is not None:
+        check_shape(anchors, [str(B), str(J), "3"], "anchors")
+        if anchor_weights is None:
+            raise ShapeError("anchor_weights: required with anchors")
+        check_shape(anchor_weights, [str(B), str(J)], "anchor_weights")
+        anchors = anchors.to(device=dev, dtype=f64)
+        anchor_weights = anchor_weights.to(device=dev, dtype=f64)
+        if not (torch.isfinite(anchors).all() and torch.isfinite(anchor_weights).all() and (anchor_weights >= 0).all()):
+            raise ValueError("anchors / anchor_weights: expected finite positions and finite weights >= 0")
 
-    def correspond(p):
-        posed = transform_points(p, P64, labels)
-        normals = None if mn is None else torch.einsum("bmij,mj->bmi", p[..., :3, :3].index_select(1, labels), mn)
-        q = posed.to(hull.dtype)
+    use_prior = prior_poses is not None and prior_weight > 0
+    if use_prior:
+        check_shape(prior_poses, [str(B), str(S), "4", "4"], "prior_poses")
+        prior_R = prior_poses[..., :3, :3].to(device=dev, dtype=f64)
+
+    if hinges is not None:
+        from .priors import hinge_cost, hinge_terms
+
+        h_pairs, h_axes, h_w = hinges
+        check_shape(h_pairs, ["K", "2"], "hinges pairs")
+        check_shape(h_axes, [str(h_pairs.shape[0]), "3"], "hinges axes")
+        check_shape(h_w, [str(h_pairs.shape[0])], "hinges weights")
+        hinges = (h_pairs.to(dev).long(), h_axes.to(device=dev, dtype=f64), h_w.to(device=dev, dtype=f64))
+
+    def prior_residual(p):
+        return roma.rotmat_to_rotvec(p[..., :3, :3] @ prior_R.transpose(-1, -2))  # (B, S, 3)
+
+    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn)
+    M = P64.shape[0]
+    y2 = None if anchors is None else torch.cat([anchors, anchors], 1)  # (B, 2J, 3)
+    w2 = None if anchors is None else torch.cat([anchor_weights, anchor_weights], 1)
+
+    def objective(p, corr, tgt_t, Y=None):
+        """F (B,), point sum of squares (B,) and :meth:`_Model.pose` (B, 3, C) at poses ``p``."""
+        if Y is None:
+            Y = m.pose(p)
+        y, _ = _pair_rows(m, Y, corr.src, corr.src.shape[1] == M)
+        e = y - tgt_t
+        pts = ((e * e) * corr.weight[:, None, :]).sum((1, 2))
+        pred = m.predictions(Y)
+        r = pred[:, :J] - pred[:, J:]
+        c = opt.w_H * pts + (jw * (r * r).sum(-1)).sum(-1)
+        if anchors is not None:
+            ra = pred - y2
+            c = c + (w2 * (ra * ra).sum(-1)).sum(-1)
+        if use_prior:
+            c = c + prior_weight * (prior_residual(p) ** 2).sum((-1, -2))
+        if hinges is not None:
+            c = c + hinge_cost(p, *hinges)
+        return c, pts, Y
+
+    def correspond(p, Y=None):
+        if Y is None:
+            Y = m.pose(p)
+        normals = None if mn is None else Y[:, :, m.s_normals].transpose(1, 2)
+        q = Y[:, :, m.s_posed].transpose(1, 2).to(hull.dtype, memory_format=torch.contiguous_format)
+        if not q.is_contiguous():
+            q = q.contiguous()
         m2h = None if cache is None else cache.lookup(nn, q, hull)
         corr = find_correspondences(
             q, hull, nn, lengths, normals, hull_normals,
             opt.max_distance, min_cos, opt.symmetric, m2h=m2h,
         )
-        return posed, Correspondences(corr.src, corr.tgt.to(f64), corr.weight.to(f64), corr.dist)
+        corr = Correspondences(corr.src, corr.tgt.to(f64), corr.weight.to(f64), corr.dist)
+        return Y, corr, corr.tgt.transpose(1, 2)
 
     lam = torch.full((B,), float(opt.damping), dtype=f64, device=dev)
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -649,6 +1008,10 @@ def solve_pose(
     best_poses = poses.clone()
     start_score = None
     eye = torch.eye(6 * S, dtype=f64, device=dev)
+    if use_prior:
+        prior_diag = torch.zeros(6 * S, dtype=f64, device=dev)
+        prior_diag.view(S, 6)[:, :3] = prior_weight
+        prior_diag = torch.diag(prior_diag)
 
     def track_best(p, cost, corr):
         nonlocal best_score, best_poses, start_score
@@ -657,41 +1020,68 @@ def solve_pose(
         if start_score is None:
             start_score = score.clone()
         better = score < best_score
-        best_score = torch.where(better, score, best_score)
-        best_poses = torch.where(better[:, None, None, None], p, best_poses)
+        if bool(better.all()):
+            best_score, best_poses = score, p
+        else:
+            best_score = torch.where(better, score, best_score)
+            best_poses = torch.where(better[:, None, None, None], p, best_poses)
         return score
 
+    Y = None  # posed vectors at ``poses`` when known
     for _ in range(opt.max_iterations):
-        posed, corr = correspond(poses)
-        JtJ, g, cost = normal_equations(poses, P64, labels, corr, joints, pairs_t, opt.w_H, jw, centroids, posed)
+        Y, corr, tgt_t = correspond(poses, Y)
+        JtJ, g, cost = _normal_eq(m, Y, corr, tgt_t, opt.w_H, corr.src.shape[1] == M)
+        if anchors is not None:
+            A_h, A_g, A_c = _anchor_eq(m, Y, anchors, anchor_weights)
+            JtJ, g, cost = JtJ + A_h, g + A_g, cost + A_c
+        if use_prior:
+            rr = prior_residual(poses)
+            JtJ = JtJ + prior_diag
+            g = g + torch.cat([prior_weight * rr, torch.zeros_like(rr)], -1).reshape(B, 6 * S)
+            cost = cost + prior_weight * (rr ** 2).sum((-1, -2))
+        if hinges is not None:
+            H_h, H_g, H_c = hinge_terms(poses, *hinges)
+            JtJ, g, cost = JtJ + H_h, g + H_g, cost + H_c
         finite = torch.isfinite(cost) & torch.isfinite(g).all(-1) & torch.isfinite(JtJ).flatten(1).all(-1)
         diverged |= ~finite
         track_best(poses, cost, corr)
         active = ~converged & ~diverged
         if not active.any():
             break
-        JtJ = torch.where(finite[:, None, None], JtJ, eye)
-        g = torch.where(finite[:, None], g, torch.zeros_like(g))
+        if not bool(finite.all()):
+            JtJ = torch.where(finite[:, None, None], JtJ, eye)
+            g = torch.where(finite[:, None], g, torch.zeros_like(g))
         diag = JtJ.diagonal(dim1=-2, dim2=-1)
         floor = 1e-9 * diag.mean(-1, keepdim=True).clamp(min=1e-12)
-        centers = _posed_centroids(poses, centroids)
+        dfl = diag + floor
+        centers = m.centers(Y)
         done = ~active
         step = torch.zeros(B, dtype=f64, device=dev)
         new_cost = cost.clone()
         for _trial in range(opt.max_trials):
-            A = JtJ + torch.diag_embed(lam[:, None] * (diag + floor))
+            A = JtJ.clone()
+            A.diagonal(dim1=-2, dim2=-1).add_(lam[:, None] * dfl)
             L, info = torch.linalg.cholesky_ex(A)
             ok_chol = info == 0
-            L = torch.where(ok_chol[:, None, None], L, eye)
+            all_chol = bool(ok_chol.all())
+            if not all_chol:
+                L = torch.where(ok_chol[:, None, None], L, eye)
             delta = -torch.cholesky_solve(g[..., None], L)[..., 0]
-            delta = torch.where(ok_chol[:, None], delta, torch.zeros_like(delta))
+            if not all_chol:
+                delta = torch.where(ok_chol[:, None], delta, torch.zeros_like(delta))
             cand = apply_increment(poses, delta.reshape(B, S, 6), centers)
-            c_new, _ = _objective(cand, P64, labels, corr, joints, pairs_t, opt.w_H, jw)
-            ok = ok_chol & torch.isfinite(c_new) & torch.isfinite(cand).flatten(1).all(-1)
-            ok = ok & (c_new <= cost)
+            c_new, _, Y_new = objective(cand, corr, tgt_t)
+            # (c_new <= cost also rejects a non-finite F: the cost of an active sample is finite)
+            ok = ok_chol & torch.isfinite(cand).flatten(1).all(-1) & (c_new <= cost)
             accept = ok & ~done
+            if bool(accept.all()):  # every sample takes this step (the usual case): no selection
+                poses, Y, step, new_cost = cand, Y_new, delta.abs().amax(-1), c_new
+                lam = (lam / 10).clamp(min=1e-12)
+                done = accept
+                break
             reject = ~ok & ~done
             poses = torch.where(accept[:, None, None, None], cand, poses)
+            Y = torch.where(accept[:, None, None], Y_new, Y)
             step = torch.where(accept, delta.abs().amax(-1), step)
             new_cost = torch.where(accept, c_new, new_cost)
             lam = torch.where(accept, (lam / 10).clamp(min=1e-12), lam)
@@ -705,20 +1095,20 @@ def solve_pose(
         converged = converged | stuck | small
         lam = torch.where(stuck, torch.full_like(lam, opt.damping), lam)
     # Final evaluation with fresh correspondences.
-    posed, corr = correspond(poses)
-    cost, pts = _objective(poses, P64, labels, corr, joints, pairs_t, opt.w_H, jw)
+    Y, corr, tgt_t = correspond(poses, Y)
+    cost, pts, _ = objective(poses, corr, tgt_t, Y)
     score = track_best(poses, cost, corr)
     diverged |= ~torch.isfinite(cost)
     # A solve whose final cost per pair rose markedly above its start went astray.
     diverged |= score > 1.5 * start_score + 1e-30
     if bool(diverged.any()):
         poses = torch.where(diverged[:, None, None, None], best_poses, poses)
-        posed, corr = correspond(poses)
-        cost, pts = _objective(poses, P64, labels, corr, joints, pairs_t, opt.w_H, jw)
+        Y, corr, tgt_t = correspond(poses)
+        cost, pts, Y = objective(poses, corr, tgt_t)
     n_pairs = corr.weight.sum(-1)
     rms = torch.where(n_pairs > 0, (pts / n_pairs.clamp(min=1)).clamp(min=0).sqrt(), torch.full_like(pts, math.inf))
-    a_p, a_c = joint_predictions(poses, joints, pairs_t)
-    mismatch = (a_p - a_c).norm(dim=-1)
+    pred = m.predictions(Y)
+    mismatch = (pred[:, :J] - pred[:, J:]).norm(dim=-1)
     return PoseSolution(
         poses=poses.to(out_dtype),
         converged=converged & ~diverged,
@@ -940,6 +1330,14 @@ class TrackerOptions:
     """The model's facing direction in its rest pose (world frame)."""
     min_travel: float = 0.1
     """Centre travel (metres) needed to take the heading from the trajectory."""
+    temporal_weight: float = 0.0
+    """Weight of a temporal prior on every segment's orientation, towards the frame's start
+    pose (the previous pose or its constant-velocity prediction); see ``prior_weight`` of
+    :func:`solve_pose` (0: off). It damps the twist of limbs, which the surface leaves free."""
+    restart: bool = False
+    """With per-frame ``start_poses`` given to :meth:`Tracker.track`: solve every frame from
+    both the previous pose and that frame's start pose (one batch of 2) and keep the lower cost,
+    so that a frame that fell into a wrong minimum is rescued by the next observation."""
 
     def __post_init__(self) -> None:
         if self.init not in ("centroid", "hypotheses"):
@@ -972,6 +1370,17 @@ class TrackResult(NamedTuple):
     warnings: list[str]
 
 
+def _best_of(sol: PoseSolution) -> PoseSolution:
+    """The sample of lowest cost among the non-diverged ones (all diverged: the lowest cost)."""
+    if sol.cost.shape[0] == 1:
+        return sol
+    score = torch.where(sol.diverged, torch.full_like(sol.cost, math.inf), sol.cost)
+    if not bool(torch.isfinite(score).any()):
+        score = sol.cost
+    k = int(torch.argmin(score))
+    return PoseSolution(*(x[k:k + 1] for x in sol))
+
+
 class Tracker:
     """Track a body model through a sequence of hulls (thin loop over :func:`solve_pose`).
 
@@ -982,6 +1391,7 @@ class Tracker:
         normals: (M, 3) rest model normals, optional.
         joint_weights: (J,) per-joint weights of G, optional.
         options: :class:`TrackerOptions`.
+        hinges: soft hinges for every solve (``hinges`` of :func:`solve_pose`), optional.
     """
 
     def __init__(
@@ -992,8 +1402,10 @@ class Tracker:
         normals: torch.Tensor | None = None,
         joint_weights: torch.Tensor | None = None,
         options: TrackerOptions | None = None,
+        hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
         self.options = options or TrackerOptions()
+        self.hinges = hinges
         _check_model(points, labels, joints, normals, NUM_SEGMENTS)
         self.points, self.labels, self.joints = points, labels, joints
         self.normals, self.joint_weights = normals, joint_weights
@@ -1002,14 +1414,19 @@ class Tracker:
             icp = replace(icp, w_G=self.options.hard_joint_weight)
         self.icp = icp
 
-    def _solve(self, hull, lengths, normals, init, iterations, symmetric=None, **changes):
+    def _solve(self, hull, lengths, normals, init, iterations, symmetric=None, anchors=None,
+               prior_poses=None, prior_weight=0.0, **changes):
+        """One :func:`solve_pose` with the tracker's model (and hinges) and changed options."""
         opt = replace(self.icp, max_iterations=iterations, **changes)
         if symmetric is not None:
             opt = replace(opt, symmetric=symmetric)
+        K = init.shape[0]
+        y, w = (None, None) if anchors is None else (anchors[0].expand(K, -1, -1), anchors[1].expand(K, -1))
         return solve_pose(
             self.points, self.labels, self.joints, hull, lengths, init,
             model_normals=self.normals, hull_normals=normals,
-            joint_weights=self.joint_weights, options=opt,
+            joint_weights=self.joint_weights, options=opt, anchors=y, anchor_weights=w,
+            prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges,
         )
 
     def track(
@@ -1018,6 +1435,9 @@ class Tracker:
         lengths: torch.Tensor | None = None,
         hull_normals: torch.Tensor | None = None,
         centers: torch.Tensor | None = None,
+        start_poses: torch.Tensor | None = None,
+        anchors: torch.Tensor | None = None,
+        anchor_weights: torch.Tensor | None = None,
     ) -> TrackResult:
         """Fit every frame of a sequence.
 
@@ -1027,6 +1447,13 @@ class Tracker:
             hull_normals: (T, N, 3) hull normals, optional.
             centers: (T, 3) centre of volume per frame (the hull stage's); default the mean of
                 the hull points.
+            start_poses: (T, S, 4, 4) a start pose per frame from another source (e.g.
+                :func:`torchmocap.init_pose.start_poses` from 2D landmarks), optional. The first
+                frame starts from it instead of the centroid alignment; with
+                ``options.restart`` every frame also tries it.
+            anchors: (T, J, 3) observed joint positions per frame, optional (the anchor term
+                of :func:`solve_pose`).
+            anchor_weights: (T, J) their weights (0: not observed); required with ``anchors``.
 
         Returns:
             :class:`TrackResult`.
@@ -1047,6 +1474,14 @@ class Tracker:
             check_shape(centers, ["T", "3"], "centers")
         centers = centers.to(dev, dt)
         usable = usable & torch.isfinite(centers).all(-1)
+        if start_poses is not None:
+            check_shape(start_poses, [str(T), str(S), "4", "4"], "start_poses")
+            start_poses = start_poses.to(dev, dt)
+        if anchors is not None:
+            check_shape(anchors, [str(T), str(J), "3"], "anchors")
+            if anchor_weights is None:
+                raise ShapeError("anchor_weights: required with anchors")
+            check_shape(anchor_weights, [str(T), str(J)], "anchor_weights")
         model_center = self.points.mean(0).to(dev)
         fwd = torch.as_tensor(o.model_forward, dtype=dt)
         model_heading = math.atan2(float(fwd[1]), float(fwd[0]))
@@ -1068,7 +1503,19 @@ class Tracker:
                 )
                 soft[f] = prev if prev is not None else rest
                 continue
-            if prev is None:
+            A = None if anchors is None else (anchors[f:f + 1].to(dev), anchor_weights[f:f + 1].to(dev))
+            if prev is None and start_poses is not None:
+                init = start_poses[f][None]
+                if o.first_frame_coarse_iterations > 0:
+                    init = self._solve(
+                        hull[f:f + 1], L, Hn, init, o.first_frame_coarse_iterations, True, anchors=A,
+                        w_G=max(self.icp.w_G, o.first_frame_joint_weight),
+                        max_distance=max(self.icp.max_distance if math.isfinite(self.icp.max_distance) else 0.0, 0.3),
+                        max_normal_angle=None,
+                    ).poses
+                sol = self._solve(hull[f:f + 1], L, Hn, init, o.first_frame_iterations,
+                                  self.icp.symmetric or o.first_frame_symmetric, anchors=A)
+            elif prev is None:
                 heading = None
                 if o.init == "centroid":
                     heading = heading_from_trajectory(centers, usable, o.min_travel)
@@ -1095,15 +1542,21 @@ class Tracker:
                     )
                     init = coarse.poses
                 sol = self._solve(hk, lk, nk, init, o.first_frame_iterations,
-                                  self.icp.symmetric or o.first_frame_symmetric)
-                score = torch.where(sol.diverged, torch.full_like(sol.cost, math.inf), sol.cost)
-                k = int(torch.argmin(score))
-                sol = PoseSolution(*(x[k:k + 1] for x in sol))
+                                  self.icp.symmetric or o.first_frame_symmetric, anchors=A)
+                sol = _best_of(sol)
             else:
                 init = prev[None]
                 if o.constant_velocity and prev2 is not None:
                     init = (prev @ torch.linalg.inv(prev2) @ prev)[None]
-                sol = self._solve(hull[f:f + 1], L, Hn, init, self.icp.max_iterations)
+                if o.restart and start_poses is not None:
+                    init = torch.cat([init, start_poses[f][None]])
+                K = init.shape[0]
+                prior = {} if o.temporal_weight <= 0 else {"prior_poses": init[:1].expand(K, -1, -1, -1),
+                                                            "prior_weight": o.temporal_weight}
+                sol = self._solve(hull[f:f + 1].expand(K, -1, -1), None if L is None else L.expand(K),
+                                  None if Hn is None else Hn.expand(K, -1, -1), init,
+                                  self.icp.max_iterations, anchors=A, **prior)
+                sol = _best_of(sol)
             if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):
                 warnings.append(f"frame {f}: the fit diverged; previous pose kept")
                 soft[f] = prev if prev is not None else sol.poses[0]
