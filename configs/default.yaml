@@ -1,21 +1,72 @@
-# The built-in defaults, written out. Every key is documented in torchmocap/config.py.
-# Override any of them on the command line: torchmocap run configs/default.yaml --capture C --out R icp.w_joint=5
+# The built-in defaults, written out (python -c "from torchmocap.config import RunConfig, to_yaml; print(to_yaml(RunConfig()))").
+# Every key is documented in torchmocap/config.py; tests/test_config.py checks that this file equals the defaults.
+# Override any of them on the command line: torchmocap run configs/default.yaml --capture C --out R icp.w_joint=50
 device: cpu
 dtype: float32
 batch_size: 8
+threads: 1
+start: 0
+stop: null
+seed: 0
 silhouettes:
-  method: auto          # masks if silhouettes/ exists, else plates if background/ exists, else temporal median
+  method: auto
+  params: {}
+  median_frames: 25
+  mediapipe_threshold: 0.5
+  mediapipe_complexity: 1
 hull:
-  voxel_size: 0.02
-  bounds: null          # null: found by a coarse first pass over the cameras' region
+  voxel_size: 0.01
+  bounds: null
+  max_extent:
+  - 2.5
+  - 2.5
+  - 2.2
   min_views: 2
   coarse_to_fine: true
+  max_surface_points: 15000
+  surface_offset: 0.0
+  coarse_voxel_size: 0.05
+  coarse_min_views: null
+  coarse_frames: 5
+  margin: 0.25
 body:
-  model: null           # null: select by stature and volume
+  model: null
+  select_frames: 5
+  sex: null
   num_points: 3000
+  scale_to_stature: true
+  max_scale: 0.08
+  min_skin_weight: 0.8
+  hull_volume_factor: 1.15
 icp:
   iterations: 15
   w_point: 1.0
-  w_joint: 10.0
+  w_joint: 100.0
+  joint_weights: {}
+  hard_joints: false
   backend: kdtree
-  symmetric: true
+  max_distance: 0.1
+  symmetric: false
+  max_normal_angle_deg: 45.0
+  init: centroid
+  landmark_weight: 20.0
+  temporal_weight: 0.0
+  knee_hinge_weight: 20.0
+  landmark_restart: false
+  landmark_smooth: 9
+  landmark_max_error_px: 25.0
+  heading_hypotheses: 8
+  first_frame_iterations: 40
+  first_frame_coarse_iterations: 20
+  first_frame_symmetric: false
+  constant_velocity: true
+  refine_joints: 0
+  refine_joint_scale: 0.05
+  joint_prior: 0.3
+  damping: 0.001
+output:
+  overlays: true
+  overlay_frames: 3
+  overlay_video: false
+  overlay_video_max_side: 540
+  plots: true

@@ -8,11 +8,15 @@ silhouettes:
 hull:
   voxel_size: 0.02
   min_views: 4
+  coarse_frames: 20   # the volume from 20 frames: with 5, the reaching arm of frames 85-92 touched its +y face
 body:
   num_points: 3000
   hull_volume_factor: 1.3   # a 4-view hull holds phantom volume; 1.3 gave the best IoU of 1.0/1.3/1.6
 icp:
-  init: hypotheses
+  init: landmarks          # MediaPipe's 2D landmarks, triangulated: the start pose and an anchor term
+  landmark_weight: 10      # per joint, in units of one point pair
+  temporal_weight: 10      # orientation prior towards the predicted pose: no twist flips, smooth angles
+  iterations: 25
 output:
   overlays: true
   overlay_frames: 3

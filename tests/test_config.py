@@ -161,3 +161,20 @@ def test_shipped_configs_load(path):
 
 def test_shipped_configs_exist():
     assert (REPO / "configs" / "default.yaml").is_file()
+
+
+def test_default_yaml_is_the_defaults():
+    """configs/default.yaml says it is the built-in defaults written out: it must stay so."""
+    assert load_config(REPO / "configs" / "default.yaml") == RunConfig()
+
+
+def test_landmark_init_needs_the_mediapipe_segmenter():
+    with pytest.raises(ConfigError, match="icp.init"):
+        load_config(None, ["icp.init=landmarks"])
+    cfg = load_config(None, ["icp.init=landmarks", "silhouettes.method=mediapipe"])
+    assert cfg.icp.init == "landmarks"
+    for key in ("icp.landmark_weight", "icp.temporal_weight", "icp.knee_hinge_weight"):
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            load_config(None, [f"{key}=-1"])
+    with pytest.raises(ConfigError, match="landmark_smooth"):
+        load_config(None, ["icp.landmark_smooth=8"])

@@ -290,3 +290,54 @@ def test_calib_show_on_the_qca_file():
         assert row[1] == "1088x1920"
         x, y, z, dist = (float(v) for v in row[6:10])
         assert dist == pytest.approx(np.sqrt(x * x + y * y + z * z), abs=2e-3)
+
+
+@pytest.mark.parametrize("width", [1088, 1080])
+def test_iou_masks_keep_each_cameras_field_of_view(width):
+    """The down-sampled IoU masks keep each camera's whole field of view.
+
+    The IoU check renders the model with the cameras scaled by ``CameraRig.with_sizes``, which
+    maps a full-resolution pixel centre u to ``(u + 0.5) * s - 0.5`` with s = small / full size.
+    A disk near the right edge of a 1088-wide camera (the factor 12 does not divide 1088) must
+    land where that mapping puts it (IoU >= 0.98 with the analytic disk at the small size); a
+    crop to a multiple of the factor shifted it by 0.6 small pixels (IoU 0.944).
+    """
+    import torch
+
+    from torchmocap.pipeline import _downsample_masks
+
+    H = 1920
+    sizes = torch.tensor([[1088, H], [width, H]])
+    cu, cv, r = 0.88 * width, 0.5 * H, 150.0
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(1088, dtype=torch.float64), indexing="ij")
+    masks = torch.zeros(1, 2, H, 1088, dtype=torch.bool)
+    masks[0, 1, :, :width] = (((u - cu) ** 2 + (v - cv) ** 2) < r * r)[:, :width]
+    small, small_sizes = _downsample_masks(masks, sizes, 160)
+    assert int(small_sizes[1, 0]) == width // 12
+    s = small_sizes[1].double() / sizes[1].double()
+    ws, hs = int(small_sizes[1, 0]), int(small_sizes[1, 1])
+    vs, us = torch.meshgrid(torch.arange(hs, dtype=torch.float64), torch.arange(ws, dtype=torch.float64), indexing="ij")
+    # the disk through the same mapping (an ellipse when the two axes scale differently)
+    x = (us - ((cu + 0.5) * s[0] - 0.5)) / (r * s[0])
+    y = (vs - ((cv + 0.5) * s[1] - 0.5)) / (r * s[1])
+    expect = x * x + y * y < 1
+    got = small[0, 1, :hs, :ws]
+    iou = float((got & expect).sum()) / float((got | expect).sum())
+    assert iou >= 0.98, iou
+
+
+def test_hull_warnings_name_the_capture_frames(capture):
+    """A carving volume that cuts the subject's head off: every frame's hull touches the top face,
+    and the warnings name frames 2..5 of the capture (``start=2``), each once, although the carve
+    runs in batches of 2 that number their frames 0 and 1."""
+    import re as _re
+
+    from torchmocap.config import load_config
+    from torchmocap.pipeline import Pipeline
+
+    cfg = load_config(None, ["start=2", "batch_size=2", "hull.voxel_size=0.03",
+                             "hull.bounds=[-1.2,-1.2,0.0,1.2,1.2,1.2]"])
+    with torch_threads(1):
+        hulls = Pipeline(cfg, progress=False).hulls(Pipeline(cfg, progress=False).open_capture(capture))
+    touched = [int(_re.match(r"frame (\d+):", w).group(1)) for w in hulls.warnings if "touches" in w]
+    assert sorted(touched) == [2, 3, 4, 5], hulls.warnings

@@ -125,11 +125,10 @@ def test_joints_from_landmarks_keeps_the_limb_landmarks():
 
 
 # ------------------------------------------------------------------------------ real footage
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 9 open: the rest-pose start lands in a tangled pose on this "
-                   "capture; measured IoU 0.717/0.760/0.717/0.735 against the 0.80 bar (docs/pose2sim_demo.md)")
-def test_pose2sim_demo_end_to_end(tmp_path):
-    """10 frames of the real capture through the whole pipeline: no lost frame, IoU >= 0.80."""
+@pytest.fixture(scope="module")
+def p2s_run(tmp_path_factory):
+    """The first 10 frames of the real capture through the whole pipeline (``icp.init=landmarks``
+    from configs/pose2sim_demo.yaml), at 2.5 cm voxels."""
     if not DATA.is_dir():
         pytest.skip("../shared/data/pose2sim_demo is absent")
     try:
@@ -137,16 +136,36 @@ def test_pose2sim_demo_end_to_end(tmp_path):
         from mediapipe.python.solutions import pose  # noqa: F401
     except Exception:  # ImportError, or a broken cv2/protobuf beside it
         pytest.skip("the mediapipe extra is not importable")
-    import numpy as np
-
     from torchmocap.config import load_config
     from torchmocap.pipeline import Pipeline
+    from torchmocap.utils import torch_threads
 
     cfg = load_config(CONFIG, ["stop=10", "hull.voxel_size=0.025", "hull.coarse_frames=3",
                                "output.overlays=false", "output.overlay_video=false", "output.plots=false"])
-    res = Pipeline(cfg, progress=False).run(DATA, tmp_path / "run")
+    with torch_threads(1):
+        return Pipeline(cfg, progress=False).run(DATA, tmp_path_factory.mktemp("p2s") / "run")
+
+
+@pytest.mark.slow
+def test_pose2sim_demo_tracks_every_frame_smoothly(p2s_run):
+    """No frame lost; knee and hip angles change by at most 10° between consecutive frames."""
+    import numpy as np
+
+    res = p2s_run
     assert res.valid.all(), f"frames lost: {np.nonzero(~res.valid)[0].tolist()}"
-    iou = res.report["silhouette_iou_mean"]
+    for j in ("left_knee", "right_knee", "left_hip", "right_hip"):
+        a = res.angles[j][:, :2]  # flexion, ab/adduction
+        jump = np.abs((np.diff(a, axis=0) + 180.0) % 360.0 - 180.0).max()
+        assert jump <= 10.0, (j, jump)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 9 open: measured IoU 0.766/0.809/0.773/0.802 on these 10 frames "
+                   "(0.744/0.784/0.765/0.790 on all 100), against the 0.80 bar; the hull itself reprojects "
+                   "at 0.85/0.90/0.87/0.91 (docs/pose2sim_demo.md)")
+def test_pose2sim_demo_silhouette_iou(p2s_run):
+    """Each camera's mean silhouette IoU >= 0.80 (issue 9's bar)."""
+    iou = p2s_run.report["silhouette_iou_mean"]
     assert set(iou) == {"cam01", "cam02", "cam03", "cam04"}
     low = {c: round(v, 3) for c, v in iou.items() if not v >= 0.80}
     assert not low, f"silhouette IoU below 0.80: {low} (all: {iou})"
@@ -167,3 +186,26 @@ def test_start_poses_smoothing_keeps_a_uniform_motion():
         expect = P0.clone()
         expect[:, :3, 3] += t * v
         torch.testing.assert_close(P[t], expect, atol=1e-9, rtol=0)
+
+
+def test_sequence_from_landmarks_fills_a_lost_frame_and_weights_joints():
+    """Per-frame landmarks of a person moving uniformly, seen by 4 cameras; in frame 3 only one
+    camera finds the person. That frame is warned about, its joints are interpolated (exact for a
+    uniform motion) and get weight 0; the trunk joints, which no landmark marks, always weigh 0."""
+    rig = ring_rig(4, radius=3.0, height=1.5, size=(640, 480), fov_deg=60.0)
+    rest = _rest_joints()
+    X = _landmarks_3d()
+    T = 7
+    v = torch.tensor([0.02, 0.01, 0.0], dtype=F64)
+    px = torch.stack([rig.project(X + t * v)[0] for t in range(T)])  # (T, C, 33, 2)
+    vis = torch.ones(T, 4, 33, dtype=F64)
+    vis[3, 1:] = 0.0
+    poses, joints, w, warns = IP.sequence_from_landmarks(px, vis, rig, rest, smooth_window=5)
+    assert len(warns) == 1 and warns[0].startswith("frame 3:")
+    J = names.JOINT_INDEX
+    for t in range(T):
+        expect = IP.joints_from_landmarks(X + t * v, rest)
+        torch.testing.assert_close(joints[t], expect, atol=1e-6, rtol=0)
+    assert (w[3] == 0).all() and (w[[0, 1, 2, 4, 5, 6]][:, J["left_knee"]] == 1).all()
+    assert (w[:, J["neck"]] == 0).all() and (w[:, J["lumbar"]] == 0).all()
+    assert poses.shape == (T, names.NUM_SEGMENTS, 4, 4)

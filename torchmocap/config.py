@@ -112,7 +112,29 @@ class ICPConfig:
     hull point faces the other way, and this test drops them."""
     init: str = "centroid"
     """First frame: centroid (heading from the centre-of-volume trajectory, hypotheses when the
-    subject does not travel) or hypotheses (always try ``heading_hypotheses`` yaws)."""
+    subject does not travel), hypotheses (always try ``heading_hypotheses`` yaws) or landmarks
+    (the MediaPipe segmenter's 2D body landmarks, triangulated: a start pose, and an anchor term
+    in every frame; needs ``silhouettes.method: mediapipe``)."""
+    landmark_weight: float = 20.0
+    """With ``init: landmarks``: weight of the anchor term that pulls each joint's two segment
+    predictions towards the triangulated, smoothed 2D landmarks in every frame (per joint, in
+    units of one point pair's weight; 0: start poses only)."""
+    temporal_weight: float = 0.0
+    """Weight of a temporal prior on each segment's orientation towards the frame's predicted
+    pose (per rad², in units of one point pair; 0: off). It holds the twist of limbs that the
+    surface leaves free, which otherwise flips and makes joint angles jump."""
+    knee_hinge_weight: float = 20.0
+    """Weight of a soft hinge at each knee (:mod:`torchmocap.priors`): thigh and shank must turn
+    the knee's flexion axis (the thigh's medio-lateral axis) alike, which leaves flexion free and
+    holds the shank's ab/adduction and twist against the thigh that the surface leaves loose
+    (in units of one point pair per squared unit-vector difference; 0: off)."""
+    landmark_restart: bool = False
+    """With ``init: landmarks``: solve every frame from both the previous pose and the
+    landmarks' pose, and keep the lower cost."""
+    landmark_smooth: int = 9
+    """With ``init: landmarks``: Savitzky–Golay window (frames, odd) of the landmark smoothing."""
+    landmark_max_error_px: float = 25.0
+    """With ``init: landmarks``: landmarks whose reprojection RMS exceeds this are not used."""
     heading_hypotheses: int = 8
     """Yaw hypotheses solved as one batch on the first frame."""
     first_frame_iterations: int = 40
@@ -236,7 +258,7 @@ def validate(cfg: RunConfig) -> None:
         "dtype": (cfg.dtype, ("float32", "float64")),
         "silhouettes.method": (cfg.silhouettes.method, ("auto", "masks", "plate", "median", "mediapipe")),
         "icp.backend": (cfg.icp.backend, ("kdtree", "voxel", "brute")),
-        "icp.init": (cfg.icp.init, ("centroid", "hypotheses")),
+        "icp.init": (cfg.icp.init, ("centroid", "hypotheses", "landmarks")),
     }
     for key, (val, ok) in choices.items():
         if val not in ok:
@@ -257,6 +279,17 @@ def validate(cfg: RunConfig) -> None:
         if k not in known:
             raise ConfigError(f"unknown config key 'silhouettes.params.{k}'; known: {sorted(known)}")
 
+    if cfg.icp.init == "landmarks" and cfg.silhouettes.method != "mediapipe":
+        raise ConfigError("config key 'icp.init': 'landmarks' needs silhouettes.method=mediapipe (the "
+                          f"landmarks come from its pose model), got silhouettes.method={cfg.silhouettes.method!r}")
+    if cfg.icp.knee_hinge_weight < 0:
+        raise ConfigError(f"config key 'icp.knee_hinge_weight' must be >= 0, got {cfg.icp.knee_hinge_weight}")
+    if cfg.icp.temporal_weight < 0:
+        raise ConfigError(f"config key 'icp.temporal_weight' must be >= 0, got {cfg.icp.temporal_weight}")
+    if cfg.icp.landmark_weight < 0:
+        raise ConfigError(f"config key 'icp.landmark_weight' must be >= 0, got {cfg.icp.landmark_weight}")
+    if cfg.icp.landmark_smooth > 1 and cfg.icp.landmark_smooth % 2 == 0:
+        raise ConfigError(f"config key 'icp.landmark_smooth' must be odd (or 0/1: off), got {cfg.icp.landmark_smooth}")
     for j in cfg.icp.joint_weights:
         if j not in JOINTS:
             raise ConfigError(f"config key 'icp.joint_weights.{j}': unknown joint; known: {list(JOINTS)}")

@@ -9,7 +9,11 @@ pose per segment, a start close enough for the articulated ICP.
 
 Functions:
     :func:`detect_landmarks` (needs the mediapipe extra), :func:`triangulate_landmarks`,
-    :func:`joints_from_landmarks` and :func:`poses_from_joints` (pure tensor code).
+    :func:`joints_from_landmarks`, :func:`poses_from_joints`, :func:`start_poses` and
+    :func:`sequence_from_landmarks` (pure tensor code). The pipeline uses the last one with the
+    landmarks that :class:`~torchmocap.silhouettes.MediaPipeSegmenter` returns beside its masks
+    (``icp.init=landmarks``): start poses for the tracker and observed joints for the ICP's
+    anchor term (:func:`torchmocap.icp.anchor_terms`).
 
 BlazePose labels left and right from the image, and it swaps them on some back views. The
 triangulation tries every per-camera labelling and keeps the most consistent one; the global
@@ -267,3 +271,84 @@ def start_poses(points: torch.Tensor, rest_joints: torch.Tensor, smooth_window: 
         X = X.to(points)
     return torch.stack([poses_from_joints(rest_joints, joints_from_landmarks(X[t], rest_joints))
                         for t in range(X.shape[0])])
+
+
+def sequence_from_landmarks(
+    pixels: torch.Tensor,
+    visibility: torch.Tensor,
+    rig: CameraRig,
+    rest_joints: torch.Tensor,
+    smooth_window: int = 9,
+    max_error_px: float = 25.0,
+    min_visibility: float = 0.5,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str]]:
+    """Start poses and observed joints for a whole sequence from per-camera 2D landmarks.
+
+    Each frame is triangulated (:func:`triangulate_landmarks`). A landmark is observed when at
+    least two views vote for it and its RMS reprojection error is below ``max_error_px``; the
+    others are filled by linear interpolation in time (and get weight 0). The landmarks are
+    then smoothed in time (Savitzky–Golay, order 2, ``smooth_window`` frames; 0 or 1: off), the
+    joints built with :func:`joints_from_landmarks` and the poses with :func:`poses_from_joints`.
+
+    Args:
+        pixels: (T, C, 33, 2) BlazePose pixels.
+        visibility: (T, C, 33) in [0, 1] (0: not found in that view).
+        rig: the C cameras.
+        rest_joints: (J, 3) the model's rest joints.
+        smooth_window: odd window length in frames.
+        max_error_px: reprojection RMS above which a landmark is not trusted.
+        min_visibility: views below this visibility do not vote.
+
+    Returns:
+        start poses (T, S, 4, 4), joints (T, J, 3), joint weights (T, J) in {0, 1} (the trunk's
+        neck and lumbar joints, which no landmark marks, are 0), and one warning per frame
+        without a usable triangulation. All float64 on the CPU.
+
+    Raises:
+        TorchmocapError: no frame could be triangulated.
+    """
+    check_shape(pixels, ["T", str(len(rig)), "33", "2"], "pixels")
+    check_shape(visibility, [str(pixels.shape[0]), str(len(rig)), "33"], "visibility")
+    T = pixels.shape[0]
+    X = torch.zeros(T, 33, 3, dtype=torch.float64)
+    ok = torch.zeros(T, 33, dtype=torch.bool)
+    warnings: list[str] = []
+    rig64 = rig.to("cpu", torch.float64)
+    for t in range(T):
+        try:
+            Xt, rms, _ = triangulate_landmarks(pixels[t].cpu(), visibility[t].cpu(), rig64, min_visibility)
+        except TorchmocapError as e:
+            warnings.append(f"frame {t}: {e}")
+            continue
+        votes = (visibility[t].cpu() >= min_visibility).sum(0)
+        X[t] = Xt
+        ok[t] = (votes >= 2) & (rms < max_error_px) & torch.isfinite(Xt).all(-1)
+    if not bool(ok.any()):
+        raise TorchmocapError("landmarks: no frame gave a usable triangulation")
+    # fill the gaps of each landmark in time (linear, held at the ends)
+    tt = np.arange(T)
+    Xn = X.numpy().copy()
+    okn = ok.numpy()
+    for k in range(33):
+        good = okn[:, k]
+        if not good.any():
+            # a landmark never seen: its side's counterpart or the body centre fills it below
+            continue
+        for d in range(3):
+            Xn[:, k, d] = np.interp(tt, tt[good], Xn[good, k, d])
+    Xs = torch.from_numpy(Xn)
+    if smooth_window > 1 and T >= smooth_window:
+        if smooth_window % 2 == 0:
+            raise TorchmocapError(f"landmarks: smooth_window must be odd, got {smooth_window}")
+        from scipy.signal import savgol_filter
+
+        Xs = torch.from_numpy(savgol_filter(Xn, smooth_window, 2, axis=0))
+    r = rest_joints.detach().cpu().double()
+    joints = torch.stack([joints_from_landmarks(Xs[t], r) for t in range(T)])
+    poses = torch.stack([poses_from_joints(r, joints[t]) for t in range(T)])
+    Jn = {n: i for i, n in enumerate(names.JOINTS)}
+    weights = torch.zeros(T, len(names.JOINTS), dtype=torch.float64)
+    for n, lm in LM.items():
+        if n in Jn:
+            weights[:, Jn[n]] = ok[:, lm].double()
+    return poses, joints, weights, warnings

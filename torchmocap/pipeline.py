@@ -14,6 +14,7 @@ down-sampled to at most :data:`IOU_MAX_SIDE` pixels per side for the model-vs-ma
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -48,6 +49,8 @@ class HullSequence:
         small_sizes: (C, 2) (width, height) of each camera's down-sampled mask.
         frames: (T,) capture frame indices.
         warnings: one line per problem.
+        landmarks: (pixels (T, C, 33, 2), visibility (T, C, 33)) BlazePose landmarks per frame
+            and camera, when the silhouettes came from the MediaPipe segmenter; else None.
     """
 
     points: torch.Tensor
@@ -63,6 +66,7 @@ class HullSequence:
     small_sizes: Optional[torch.Tensor]
     frames: np.ndarray
     warnings: list[str] = field(default_factory=list)
+    landmarks: Optional[tuple[torch.Tensor, torch.Tensor]] = None
 
 
 @dataclass
@@ -87,15 +91,25 @@ def _dtype(name: str) -> torch.dtype:
 
 
 def _downsample_masks(masks: torch.Tensor, sizes: torch.Tensor, max_side: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Area-average (B, C, H, W) bool masks to at most ``max_side`` px, per-camera sizes kept."""
+    """Area-average (B, C, H, W) bool masks to at most ``max_side`` px, per-camera sizes kept.
+
+    Camera c's whole image ``[:h_c, :w_c]`` is resampled (area average, majority vote) to
+    ``floor(size_c / f)`` with one integer factor f for all cameras, so that it keeps its field
+    of view and :meth:`CameraRig.with_sizes` gives its cameras exactly (a crop to a multiple of
+    f would shift a camera whose size f does not divide by up to f - 1 pixels).
+    """
     B, C, H, W = masks.shape
     f = max(1, math.ceil(max(H, W) / max_side))
     if f == 1:
         return masks.clone(), sizes.clone()
-    h, w = H // f, W // f
-    m = masks[..., : h * f, : w * f].float().reshape(B, C, h, f, w, f).mean((3, 5)) >= 0.5
     small = torch.div(sizes, f, rounding_mode="floor")
-    return m, small
+    out = torch.zeros(B, C, H // f, W // f, dtype=torch.bool, device=masks.device)
+    for c in range(C):
+        w, h = int(sizes[c, 0]), int(sizes[c, 1])
+        ws, hs = int(small[c, 0]), int(small[c, 1])
+        m = torch.nn.functional.interpolate(masks[:, c:c + 1, :h, :w].float(), size=(hs, ws), mode="area")
+        out[:, c, :hs, :ws] = m[:, 0] >= 0.5
+    return out, small
 
 
 class Pipeline:
@@ -210,6 +224,9 @@ class Pipeline:
         if method in ("plate", "median"):
             return subtract_background(frames, state["plate"], state["params"])
         masks = state["segmenter"](frames)
+        lm = state["segmenter"].last_landmarks
+        for b, i in enumerate(indices):
+            state.setdefault("landmarks", {})[int(i)] = (lm[0][b], lm[1][b])
         return clean_masks(masks, state["params"])
 
     # ------------------------------------------------------------------ hull
@@ -320,7 +337,8 @@ class Pipeline:
                 sp = sp._replace(points=sp.points + sp.normals * (self.config.hull.surface_offset * grid.voxel_size))
             st = hull_stats(carved, dtype=self.dtype)
             self._tic("hull", t0)
-            warnings += [w for w in carved.warnings]
+            # the carve numbers frames within the batch: name the capture's frames instead
+            warnings += [re.sub(r"^frame (\d+):", lambda m: f"frame {idx[int(m.group(1))]}:", w) for w in carved.warnings]
             for b in range(len(idx)):
                 n = int(sp.lengths[b])
                 pts.append(sp.points[b, :n])
@@ -342,9 +360,13 @@ class Pipeline:
         valid = cat("valid")
         for f in np.nonzero(~valid.cpu().numpy())[0]:
             warnings.append(f"frame {int(indices[f])}: empty hull; the frame is marked missing")
+        landmarks = None
+        if "landmarks" in state:
+            lm = [state["landmarks"][int(i)] for i in indices]
+            landmarks = (torch.stack([a for a, _ in lm]), torch.stack([b for _, b in lm]))
         return HullSequence(P, Q, torch.tensor(lens, device=self.device), cat("volume"), cat("top"),
                             cat("center"), cat("bbox_min"), cat("bbox_max"), valid,
-                            torch.cat(small), small_sizes, indices, warnings)
+                            torch.cat(small), small_sizes, indices, warnings, landmarks)
 
     # ------------------------------------------------------------------ body model
     def select_model(self, hulls: HullSequence):
@@ -416,7 +438,9 @@ class Pipeline:
                               first_frame_iterations=c.first_frame_iterations,
                               first_frame_coarse_iterations=c.first_frame_coarse_iterations,
                               first_frame_symmetric=c.first_frame_symmetric,
-                              constant_velocity=c.constant_velocity, hard_joints=c.hard_joints)
+                              constant_velocity=c.constant_velocity, hard_joints=c.hard_joints,
+                              restart=c.init == "landmarks" and c.landmark_restart,
+                              temporal_weight=c.temporal_weight)
 
     def model_points(self, model):
         """ICP model points (M, 3), normals (M, 3) and labels (M,), sampled uniformly by area.
@@ -445,11 +469,51 @@ class Pipeline:
         pts, nrm, lab = sample_surface(model.vertices, f[keep], lab_v, self.config.body.num_points, seed=self.config.seed)
         return pts.to(self.device, self.dtype), nrm.to(self.device, self.dtype), lab.to(self.device)
 
-    def track(self, model, hulls: HullSequence):
-        """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`)."""
+    def landmark_inputs(self, model, hulls: HullSequence, rig: CameraRig):
+        """Start poses (T, S, 4, 4), observed joints (T, J, 3) and anchor weights (T, J) from the
+        segmenter's landmarks (``icp.init=landmarks``), and the warnings of the triangulation."""
+        from .init_pose import sequence_from_landmarks
+
+        c = self.config.icp
+        if hulls.landmarks is None:
+            raise ConfigError("icp.init=landmarks: the silhouette stage returned no landmarks "
+                              "(it needs silhouettes.method=mediapipe)")
+        poses, joints, w, warns = sequence_from_landmarks(
+            hulls.landmarks[0], hulls.landmarks[1], rig, model.joints, smooth_window=c.landmark_smooth,
+            max_error_px=c.landmark_max_error_px)
+        cast = lambda x: x.to(self.device, self.dtype)  # noqa: E731
+        warns = [f"landmarks: {w_}" for w_ in warns]
+        return cast(poses), cast(joints), cast(w * c.landmark_weight), warns
+
+    def knee_hinges(self, model):
+        """The soft knee hinges of ``icp.knee_hinge_weight`` (None when 0): thigh/shank pairs,
+        the thighs' medio-lateral rest axes (column Y of their anatomical frames), the weights."""
+        w = self.config.icp.knee_hinge_weight
+        if w <= 0:
+            return None
+        si = names.SEGMENT_INDEX
+        pairs = torch.tensor([[si["left_thigh"], si["left_shank"]], [si["right_thigh"], si["right_shank"]]],
+                             device=self.device)
+        axes = model.rest_frames[pairs[:, 0], :3, 1].to(self.device, self.dtype)
+        return pairs, axes, torch.full((2,), float(w), dtype=self.dtype, device=self.device)
+
+    def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
+        """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`).
+
+        ``rig`` (the capture's cameras) is needed with ``icp.init=landmarks``.
+        """
         from .icp import Tracker
 
         t0 = time.perf_counter()
+        extra: dict[str, Any] = {}
+        if self.config.icp.init == "landmarks":
+            if rig is None:
+                raise ConfigError("icp.init=landmarks: Pipeline.track needs the capture's rig")
+            start, obs, aw, warns = self.landmark_inputs(model, hulls, rig)
+            extra = {"start_poses": start}
+            if self.config.icp.landmark_weight > 0:
+                extra.update(anchors=obs, anchor_weights=aw)
+            hulls.warnings.extend(warns)
         pts, nrm, lab = self.model_points(model)
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
         for j, w in self.config.icp.joint_weights.items():
@@ -469,8 +533,9 @@ class Pipeline:
                 # a refinement pass lets the segments follow the data more freely, so that their
                 # relative motion shows the subject's joints rather than the model's
                 o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
-            tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o)
-            res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center)
+            tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
+                              hinges=self.knee_hinges(model))
+            res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **extra)
         self.tracked_joints = joints
         self._tic("track", t0)
         return res
@@ -529,7 +594,7 @@ class Pipeline:
         model, selection = self.select_model(hulls)
         model = self.scale_model(model, hulls, selection)
         self._tic("select", t0)
-        res = self.track(model, hulls)
+        res = self.track(model, hulls, capture.rig)
         valid = (res.valid & hulls.valid).cpu().numpy()
         t0 = time.perf_counter()
         angles = self.angles(model, res.poses)
