@@ -2,9 +2,14 @@
 
 Usage:
     python scripts/build_repository.py [--out torchmocap/data/repository.npz] [--cache DIR]
-        [--batch 16]
+        [--batch 16] [--upper-arm-ratio 0.186]
     python scripts/build_repository.py --figure [--ansur ../shared/data/anthropometry]
-        (Figure 2 only, from the existing artefact; no anny needed)
+        [--figure-out PNG]  (Figure 2 only, from the existing artefact; no anny needed)
+
+``--upper-arm-ratio R`` calibrates every model's upper arm with anny's ``measure-upperarm-length``
+local change so that shoulder->elbow = R x stature (0.186: Drillis & Contini / Winter); the
+value is stored per model as the phenotype column ``upperarm_length``. Default: off (anny's
+own arms, today's artefact).
 
 The first run builds anny's cache (~75 s, ~0.8 GB; ``--cache`` or ``ANNY_CACHE_DIR`` moves it).
 """
@@ -27,12 +32,18 @@ def main(argv=None) -> int:
     parser.add_argument("--cache", type=Path, default=None, help="anny cache directory")
     parser.add_argument("--batch", type=int, default=16, help="phenotypes per anny call")
     parser.add_argument("--figure", action="store_true",
-                        help="only draw docs/figures/fig2_upper_arm.png from the artefact")
+                        help="only draw Figure 2 (--figure-out) from the artefact")
+    parser.add_argument("--figure-out", type=Path,
+                        default=ROOT / "docs" / "figures" / "fig2_upper_arm.png",
+                        help="where --figure writes the PNG")
+    parser.add_argument("--upper-arm-ratio", type=float, default=None,
+                        help="calibrate shoulder->elbow to this fraction of stature "
+                             "(e.g. 0.186, Drillis & Contini / Winter); default: off")
     parser.add_argument("--ansur", type=Path,
                         default=ROOT.parent / "shared" / "data" / "anthropometry")
     args = parser.parse_args(argv)
     if args.figure:
-        out = ROOT / "docs" / "figures" / "fig2_upper_arm.png"
+        out = args.figure_out
         res = plot_figure2(load_repository(args.out), args.ansur, out)
         for sex, r in res.items():
             for kind, t in r.items():
@@ -43,7 +54,8 @@ def main(argv=None) -> int:
                       f"{t['repo_mm'][-1] - t['pop_mm'][-1]:+.0f} mm")
         print(f"wrote {out}")
         return 0
-    info = build_repository(args.out, cache_dir=args.cache, batch_size=args.batch)
+    info = build_repository(args.out, cache_dir=args.cache, batch_size=args.batch,
+                            upper_arm_ratio=args.upper_arm_ratio)
     print(f"wrote {args.out}: {info['models']} models, {info['bytes'] / 1e6:.2f} MB, "
           f"anny load {info['load_s']:.1f} s, build {info['build_s']:.1f} s")
     return 0

@@ -430,6 +430,33 @@ def test_builder_rebuilds_a_model_that_matches_the_artefact(repo):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not HAS_ANNY, reason="anny is not installed")
+def test_upper_arm_calibration_meets_the_ratio_and_keeps_the_rest(repo):
+    """The optional upper-arm calibration (anny's measure-upperarm-length local change): the
+    shoulder->elbow joint distance becomes 0.186 x stature on both sides, the stature and the
+    forearm do not change, and anny's own arm comes back with the change at 0."""
+    from torchmocap.body import build
+
+    anny_model = build.load_anny()
+    phen = [dict(zip(build.PHENOTYPE_NAMES, map(float, repo.phenotype[i][:6]))) for i in (5, 100)]
+    cal = build.calibrate_upper_arm(anny_model, phen, build.WINTER_UPPER_ARM_RATIO)
+    before, after = build.build_models(anny_model, phen), build.build_models(anny_model, cal)
+    J = names.JOINT_INDEX
+    for side in ("left", "right"):
+        sh, el, wr = J[f"{side}_shoulder"], J[f"{side}_elbow"], J[f"{side}_wrist"]
+        arm = np.linalg.norm(after.joints[:, el] - after.joints[:, sh], axis=-1)
+        np.testing.assert_allclose(arm / after.stature, build.WINTER_UPPER_ARM_RATIO, atol=2e-4)
+        fore = lambda b: np.linalg.norm(b.joints[:, wr] - b.joints[:, el], axis=-1)  # noqa: E731
+        np.testing.assert_allclose(fore(after), fore(before), atol=1e-3)
+        assert (np.linalg.norm(before.joints[:, el] - before.joints[:, sh], axis=-1) < arm - 0.03).all()
+    np.testing.assert_allclose(after.stature, before.stature, atol=2e-4)
+    zero = build.build_models(anny_model, [dict(p, **{build.UPPER_ARM_KEY: 0.0}) for p in phen])
+    np.testing.assert_allclose(zero.joints, before.joints, atol=1e-6)
+    with pytest.raises(ValueError):
+        build.calibrate_upper_arm(anny_model, phen, 1.5)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_ANNY, reason="anny is not installed")
 def test_fit_phenotype_reaches_a_stature_and_volume(repo):
     from torchmocap.body import build, fit_phenotype
 

@@ -17,7 +17,13 @@ Pipeline, per phenotype (batched through anny's rest model):
    neck = ``neck01``, and **lumbar = the head of ``spine04``**, i.e. the joint between anny's
    lowest spine bone ``spine05`` (which starts at the pelvis root and stays with the pelvis
    segment) and ``spine04``; it lies 8–11 cm above the hip-joint line (about L4/L5).
-5. Rest anatomical frames (see :func:`anatomical_frames`), stature (mesh height) and volume
+5. Optional upper-arm calibration (``upper_arm_ratio``, off by default): anny's local change
+   ``measure-upperarm-length`` (:data:`UPPER_ARM_CHANGE`) lengthens both upper arms along their
+   long axis; it moves the elbow and wrist bone heads rigidly with the mesh (the shoulder,
+   the forearm length and the stature do not change). Its value is set per model so that the
+   shoulder->elbow joint-centre distance is ``upper_arm_ratio`` × stature (see
+   :func:`calibrate_upper_arm`) and stored as the extra phenotype column ``upperarm_length``.
+6. Rest anatomical frames (see :func:`anatomical_frames`), stature (mesh height) and volume
    (signed divergence-theorem volume of the closed mesh, equal to ``trimesh.Trimesh.volume``),
    both computed from the *stored* (quantised) vertices so that they match the loaded meshes.
 """
@@ -49,6 +55,19 @@ ADULT_AGE = 0.79
 REFERENCE_PHENOTYPE = np.array([0.0, ADULT_AGE, 0.5, 1 / 3, 0.36, 0.5])
 """Phenotype of the model the surface landmarks are picked on (a man of middle height and
 average build; the nearest grid model is used)."""
+
+UPPER_ARM_CHANGE = "measure-upperarm-length-incr"
+"""anny local change (positive label; negative values use ``measure-upperarm-length-decr``)
+that lengthens both upper arms: about +70 mm of shoulder->elbow distance per unit."""
+
+UPPER_ARM_KEY = "upperarm_length"
+"""Phenotype-dict key (and artefact ``phenotype_names`` entry) holding that local change's value;
+absent or 0 = anny's own arm."""
+
+WINTER_UPPER_ARM_RATIO = 0.186
+"""Upper-arm length / stature of Drillis & Contini (1966), as tabulated by Winter,
+*Biomechanics and Motor Control of Human Movement* (segment lengths as fractions of height H).
+Winter draws it between shoulder level (0.818 H) and elbow level (0.630 H)."""
 
 VERTEX_QUANTUM = 1e-4
 """Stored vertex coordinates are int16 multiples of this (0.1 mm; range ±3.27 m)."""
@@ -116,7 +135,10 @@ def default_phenotypes() -> list[dict[str, float]]:
 
 
 def load_anny(cache_dir: Optional[str | Path] = None):
-    """anny's model with the repository's topology (float64, CPU).
+    """anny's model with the repository's topology (float64, CPU) and the upper-arm local change.
+
+    The local change (:data:`UPPER_ARM_CHANGE`) is a blend shape with coefficient 0 unless a
+    phenotype sets :data:`UPPER_ARM_KEY`, so models without it are unchanged.
 
     The first call builds anny's cache (about 75 s and 0.8 GB; ``cache_dir`` or the
     ``ANNY_CACHE_DIR`` environment variable moves it); later calls take about a second.
@@ -128,7 +150,8 @@ def load_anny(cache_dir: Optional[str | Path] = None):
         raise ImportError("building the body repository needs anny: pip install anny") from err
     if cache_dir is not None:
         anny.paths.set_anny_cache_path(cache_dir)
-    return anny.Anny(topology=ANNY_TOPOLOGY, phenotypes="default")
+    return anny.Anny(topology=ANNY_TOPOLOGY, phenotypes="default",
+                     local_changes=[UPPER_ARM_CHANGE])
 
 
 def _phenotype_tensor(model, phenotypes: Sequence[dict[str, float]]) -> torch.Tensor:
@@ -137,15 +160,33 @@ def _phenotype_tensor(model, phenotypes: Sequence[dict[str, float]]) -> torch.Te
     return torch.tensor(rows, dtype=model.dtype, device=model.device)
 
 
-def anny_rest(model, phenotype: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _local_change_tensor(model, upper_arm: torch.Tensor) -> torch.Tensor:
+    """(B, L) local-change values of ``model``: :data:`UPPER_ARM_CHANGE` = ``upper_arm`` (B,)."""
+    labels = list(getattr(model, "local_change_labels", []) or [])
+    out = upper_arm.new_zeros(upper_arm.shape[0], len(labels))
+    if UPPER_ARM_CHANGE in labels:
+        out[:, labels.index(UPPER_ARM_CHANGE)] = upper_arm
+    elif bool((upper_arm != 0).any()):
+        raise ValueError(f"anny model lacks the local change {UPPER_ARM_CHANGE!r} (loaded with "
+                         f"local_changes={labels}); load it with build.load_anny()")
+    return out
+
+
+def anny_rest(model, phenotype: torch.Tensor, upper_arm: Optional[torch.Tensor] = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
     """anny's rest vertices (B, V, 3) and bone heads (B, 104, 3), in anny's frame.
 
     Args:
         model: an ``anny.Anny``.
         phenotype: (B, 6) values of ``model.phenotype_labels``; differentiable.
+        upper_arm: optional (B,) values of the local change :data:`UPPER_ARM_CHANGE`
+            (default 0: anny's own arm).
     """
     empty = phenotype.new_zeros(phenotype.shape[0], 0)
-    coeffs = model._get_phenotype_blendshape_coefficients(phenotype, empty, empty)
+    if upper_arm is None:
+        upper_arm = phenotype.new_zeros(phenotype.shape[0])
+    local = _local_change_tensor(model, upper_arm)
+    coeffs = model._get_phenotype_blendshape_coefficients(phenotype, local, empty)
     rest = model.get_rest_model(coeffs)
     return rest["rest_vertices"], rest["rest_bone_heads"]
 
@@ -287,10 +328,11 @@ class BuiltModels:
     rest_frames: np.ndarray  # (M, S, 4, 4) float64
     stature: np.ndarray  # (M,) float64, from the quantised vertices
     volume: np.ndarray  # (M,) float64, from the quantised vertices
-    phenotype: np.ndarray  # (M, 6) float64 in PHENOTYPE_NAMES order
+    phenotype: np.ndarray  # (M, P) float64 in phenotype_names order
     faces: np.ndarray = field(repr=False)  # (F, 3) int32
     labels: np.ndarray = field(repr=False)  # (V,) int8
     skin_weights: np.ndarray = field(repr=False)  # (V, S) float16
+    phenotype_names: tuple[str, ...] = PHENOTYPE_NAMES  # + (UPPER_ARM_KEY,) when calibrated
 
 
 def build_models(model, phenotypes: Sequence[dict[str, float]], batch_size: int = 16) -> BuiltModels:
@@ -298,7 +340,9 @@ def build_models(model, phenotypes: Sequence[dict[str, float]], batch_size: int 
 
     Args:
         model: ``anny.Anny`` from :func:`load_anny`.
-        phenotypes: M phenotype dicts (keys of :data:`PHENOTYPE_NAMES`; missing ones are 0.5).
+        phenotypes: M phenotype dicts (keys of :data:`PHENOTYPE_NAMES`; missing ones are 0.5),
+            optionally with :data:`UPPER_ARM_KEY` (the upper-arm local change; missing = 0).
+            When any dict has that key, ``phenotype`` gets it as a 7th column.
         batch_size: phenotypes per anny call (bounds memory; anny's rest model is ~10 ms per model).
     """
     bone = {b: i for i, b in enumerate(model.bone_labels)}
@@ -308,10 +352,15 @@ def build_models(model, phenotypes: Sequence[dict[str, float]], batch_size: int 
     weights = segment_skin_weights(model)
     labels = weights.argmax(1)
     P = _phenotype_tensor(model, phenotypes)
+    arm = torch.tensor([float(p.get(UPPER_ARM_KEY, 0.0)) for p in phenotypes],
+                       dtype=P.dtype, device=P.device)
+    pnames = PHENOTYPE_NAMES + ((UPPER_ARM_KEY,) if any(UPPER_ARM_KEY in p for p in phenotypes)
+                                else ())
     out = {k: [] for k in ("vq", "joints", "frames", "stature", "volume")}
     with torch.no_grad():
         for start in range(0, len(P), batch_size):
-            verts, heads = anny_rest(model, P[start:start + batch_size])
+            verts, heads = anny_rest(model, P[start:start + batch_size],
+                                     arm[start:start + batch_size])
             hip_mid = 0.5 * (heads[:, bone["upperleg01.L"]] + heads[:, bone["upperleg01.R"]])
             verts, heads = anny_to_world(verts, heads, hip_mid)
             vq = torch.round(verts / VERTEX_QUANTUM)
@@ -329,10 +378,54 @@ def build_models(model, phenotypes: Sequence[dict[str, float]], batch_size: int 
     return BuiltModels(
         vertices_q=cat["vq"], joints=cat["joints"], rest_frames=cat["frames"],
         stature=cat["stature"].astype(np.float64), volume=cat["volume"].astype(np.float64),
-        phenotype=np.array([[float(p.get(k, 0.5)) for k in PHENOTYPE_NAMES] for p in phenotypes]),
+        phenotype=np.array([[float(p.get(k, 0.0 if k == UPPER_ARM_KEY else 0.5)) for k in pnames]
+                            for p in phenotypes]),
         faces=faces.numpy().astype(np.int32), labels=labels.numpy().astype(np.int8),
-        skin_weights=weights.numpy().astype(np.float16),
+        skin_weights=weights.numpy().astype(np.float16), phenotype_names=pnames,
     )
+
+
+def calibrate_upper_arm(model, phenotypes: Sequence[dict[str, float]], ratio: float,
+                        tol: float = 1e-5) -> list[dict[str, float]]:
+    """Phenotypes with :data:`UPPER_ARM_KEY` set so that shoulder->elbow = ``ratio`` × stature.
+
+    The joint-centre distance (left side; anny is symmetric) is piecewise linear in the local
+    change (the ``-incr`` blend shape for positive values, ``-decr`` for negative ones) and the
+    stature does not depend on it, so the value is solved from the models at −1, 0 and +1 and
+    then checked.
+
+    Args:
+        model: ``anny.Anny`` from :func:`load_anny`.
+        phenotypes: M phenotype dicts (an existing :data:`UPPER_ARM_KEY` is replaced).
+        ratio: target shoulder->elbow distance / stature, e.g. :data:`WINTER_UPPER_ARM_RATIO`.
+        tol: accepted error of the result, metres.
+
+    Raises:
+        ValueError: for a ratio outside (0, 1), or when the solved models miss the target by
+            more than ``tol``.
+    """
+    if not 0.0 < float(ratio) < 1.0:
+        raise ValueError(f"calibrate_upper_arm: ratio must be in (0, 1), got {ratio!r}")
+    base = [{k: v for k, v in p.items() if k != UPPER_ARM_KEY} for p in phenotypes]
+    sh, el = names.JOINT_INDEX["left_shoulder"], names.JOINT_INDEX["left_elbow"]
+
+    def arm_and_stature(values):
+        b = build_models(model, [dict(p, **{UPPER_ARM_KEY: v}) for p, v in zip(base, values)])
+        return np.linalg.norm(b.joints[:, el] - b.joints[:, sh], axis=-1), b.stature
+
+    M = len(base)
+    d0, s0 = arm_and_stature([0.0] * M)
+    dp, _ = arm_and_stature([1.0] * M)
+    dm, _ = arm_and_stature([-1.0] * M)
+    need = float(ratio) * s0 - d0
+    value = np.where(need >= 0, need / (dp - d0), -need / (dm - d0))
+    out = [dict(p, **{UPPER_ARM_KEY: float(v)}) for p, v in zip(base, value)]
+    d, s = arm_and_stature(value.tolist())
+    err = np.abs(d - float(ratio) * s)
+    if float(err.max()) > tol:
+        raise ValueError(f"calibrate_upper_arm: shoulder->elbow misses {ratio} x stature by "
+                         f"{err.max() * 1000:.3f} mm (tolerance {tol * 1000:.3f} mm)")
+    return out
 
 
 def build_repository(
@@ -341,6 +434,7 @@ def build_repository(
     cache_dir: Optional[str | Path] = None,
     batch_size: int = 16,
     check_watertight: bool = True,
+    upper_arm_ratio: Optional[float] = None,
 ) -> dict[str, float]:
     """Build the repository and write it as a compressed ``.npz``.
 
@@ -351,6 +445,10 @@ def build_repository(
         batch_size: phenotypes per anny call.
         check_watertight: verify with trimesh that the first mesh is watertight (the volume
             is then well defined).
+        upper_arm_ratio: if given, calibrate each model's upper arm with
+            :func:`calibrate_upper_arm` (shoulder->elbow = ratio × stature; e.g.
+            :data:`WINTER_UPPER_ARM_RATIO`) and store the local-change value as the phenotype
+            column :data:`UPPER_ARM_KEY`. None (default): anny's own arms, 6 phenotype columns.
 
     Returns:
         timings and sizes: ``load_s``, ``build_s``, ``models``, ``bytes``.
@@ -359,15 +457,22 @@ def build_repository(
     t0 = time.perf_counter()
     model = load_anny(cache_dir)
     t1 = time.perf_counter()
+    if upper_arm_ratio is not None:
+        phenotypes = calibrate_upper_arm(model, phenotypes, upper_arm_ratio)
     built = build_models(model, phenotypes, batch_size=batch_size)
     if check_watertight:
         import trimesh
 
-        mesh = trimesh.Trimesh(built.vertices_q[0] * VERTEX_QUANTUM, built.faces, process=False)
-        if not (mesh.is_watertight and mesh.is_winding_consistent):
-            raise RuntimeError("anny mesh is not watertight: the volume would be ill-defined")
+        # The upper-arm local change moves vertices per model: check them all then.
+        for i in (range(len(phenotypes)) if upper_arm_ratio is not None else [0]):
+            mesh = trimesh.Trimesh(built.vertices_q[i] * VERTEX_QUANTUM, built.faces,
+                                   process=False)
+            if not (mesh.is_watertight and mesh.is_winding_consistent):
+                raise RuntimeError(f"anny mesh {i} is not watertight: the volume would be "
+                                   "ill-defined")
     # Landmarks on the man of middle height and average build (the topology is shared).
-    ref = int(np.argmin(np.abs(built.phenotype - REFERENCE_PHENOTYPE).sum(1)))
+    ref = int(np.argmin(np.abs(built.phenotype[:, :len(REFERENCE_PHENOTYPE)]
+                               - REFERENCE_PHENOTYPE).sum(1)))
     lms = surface_landmarks(torch.from_numpy(built.vertices_q[ref] * VERTEX_QUANTUM),
                             torch.from_numpy(built.joints[ref]))
     t2 = time.perf_counter()
@@ -388,12 +493,14 @@ def build_repository(
         stature=built.stature,
         volume=built.volume,
         phenotype=built.phenotype,
-        phenotype_names=np.array(PHENOTYPE_NAMES),
+        phenotype_names=np.array(built.phenotype_names),
         landmark_names=np.array(list(lms)),
         landmark_vertices=np.array(list(lms.values()), dtype=np.int64),
         segment_names=np.array(names.SEGMENTS),
         joint_names=np.array(names.JOINTS),
-        source=np.array(f"anny {anny.__version__}, topology {ANNY_TOPOLOGY}"),
+        source=np.array(f"anny {anny.__version__}, topology {ANNY_TOPOLOGY}" + (
+            "" if upper_arm_ratio is None else
+            f", upper arm = {upper_arm_ratio} x stature ({UPPER_ARM_CHANGE})")),
     )
     return dict(load_s=t1 - t0, build_s=t2 - t1, models=len(phenotypes),
                 bytes=path.stat().st_size)
