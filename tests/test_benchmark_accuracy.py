@@ -141,3 +141,42 @@ def test_one_tiny_cell_end_to_end(bench, repo, tmp_path):
     again = bench.run_grid([cell], tmp_path, progress=False, repository=repo)[0]
     assert again["runtime_s"]["synthesis"] == 0.0
     assert again["mean_joint_error_mm"] == pytest.approx(rec["mean_joint_error_mm"], abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def ov(bench):
+    """scripts/benchmark_overlays.py (it reuses the ``bench`` module registered by that fixture)."""
+    spec = importlib.util.spec_from_file_location("benchmark_overlays", SCRIPT.with_name("benchmark_overlays.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.ba is bench
+    return mod
+
+
+class TestOverlays:
+    """scripts/benchmark_overlays.py: one cell per benchmark motion, the crop, the size limit."""
+
+    def test_one_benchmark_cell_per_motion(self, ov, bench):
+        cells = ov.overlay_cells(frames=12)
+        motions = [c.motion for c in cells]
+        assert sorted(motions) == sorted((*bench.TUNING_MOTIONS, *bench.HELDOUT_MOTIONS))
+        for c in cells:
+            assert (c.cameras, c.noise, c.joints, c.frames) == (8, "clean", "soft", 12)
+            # each is a cell of the benchmark grid itself (same name: same capture, seed, protocol)
+            grid = bench.grid_cells(c.split, 12, c.size, cameras=(8,), noises=("clean",), hard_joints=False)
+            assert c.name in {g.name for g in grid}
+
+    def test_crop_box_holds_the_joints(self, ov):
+        jpx = np.array([[100.0, 50.0], [120.0, 200.0], [90.0, 180.0], [np.nan, np.nan]])
+        x0, y0, x1, y1 = ov._crop_box(jpx, 300, 240)
+        assert 0 <= x0 < 90 and 120 < x1 <= 300 and 0 <= y0 < 50 and 200 < y1 <= 240
+        assert ov._crop_box(np.full((3, 2), np.nan), 300, 240) == (0, 0, 300, 240)
+
+    def test_save_png_respects_the_size_limit(self, ov, tmp_path):
+        import cv2
+
+        img = np.random.default_rng(0).integers(0, 256, (400, 600, 3), dtype=np.uint8)  # incompressible
+        n = ov.save_png(tmp_path / "x.png", img, max_bytes=100_000)
+        back = cv2.imread(str(tmp_path / "x.png"))
+        assert n == (tmp_path / "x.png").stat().st_size <= 100_000
+        assert back.shape[0] < 400 and back.shape[1] / back.shape[0] == pytest.approx(1.5, rel=0.02)

@@ -27,10 +27,14 @@ from .report import markdown_table, plot_joint_trajectories, plot_knee_angles, p
 
 RUN_MARKERS = ("report.json", "joint_centers.csv", "segment_poses.npz", "config.yaml")
 
-#: Colours (BGR for OpenCV drawing) of the subject's left and right side in overlays.
-LEFT_BGR = (60, 60, 230)
-RIGHT_BGR = (60, 200, 60)
-CENTRE_BGR = (230, 160, 40)
+#: Overlay colours, RGB (the overlay is drawn on the RGB frame): the subject's left side red, right
+#: side green, midline (pelvis, trunk, neck, head) orange; the posed model's silhouette is blended
+#: towards light blue (azure) with a cyan outline.
+LEFT_RGB = (230, 60, 60)
+RIGHT_RGB = (60, 200, 60)
+CENTRE_RGB = (255, 150, 30)
+MODEL_TINT_RGB = (0, 200, 255)
+MODEL_EDGE_RGB = (0, 255, 255)
 
 
 def prepare_run_folder(out: str | Path, overwrite: bool) -> Path:
@@ -49,10 +53,10 @@ def prepare_run_folder(out: str | Path, overwrite: bool) -> Path:
 
 def _side_color(name: str) -> tuple[int, int, int]:
     if name.startswith("left"):
-        return LEFT_BGR
+        return LEFT_RGB
     if name.startswith("right"):
-        return RIGHT_BGR
-    return CENTRE_BGR
+        return RIGHT_RGB
+    return CENTRE_RGB
 
 
 def draw_overlay(frame_rgb: np.ndarray, model_mask: np.ndarray, joints_px: np.ndarray,
@@ -66,16 +70,17 @@ def draw_overlay(frame_rgb: np.ndarray, model_mask: np.ndarray, joints_px: np.nd
         joints_in_view: (J,) bool.
 
     Returns:
-        (H, W, 3) uint8 RGB. The subject's left is red, the right green, the midline orange.
+        (H, W, 3) uint8 RGB. The model's silhouette is tinted light blue with a cyan outline; the
+        skeleton's left side is red, the right green, the midline orange (:data:`LEFT_RGB`,
+        :data:`RIGHT_RGB`, :data:`CENTRE_RGB`, :data:`MODEL_TINT_RGB`, :data:`MODEL_EDGE_RGB`).
     """
     import cv2
 
-    img = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2BGR)
-    tint = img.copy()
-    tint[model_mask] = (0.45 * tint[model_mask] + 0.55 * np.array([255, 200, 0])).astype(np.uint8)
+    tint = np.array(frame_rgb, dtype=np.uint8, copy=True)  # drawn in RGB: the colours are RGB
+    tint[model_mask] = (0.45 * tint[model_mask] + 0.55 * np.array(MODEL_TINT_RGB)).astype(np.uint8)
     edge = model_mask ^ cv2.erode(model_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    tint[edge] = (255, 255, 0)
-    H, W = img.shape[:2]
+    tint[edge] = MODEL_EDGE_RGB
+    H, W = tint.shape[:2]
     th = max(2, int(round(max(H, W) / 300)))
     # bones: joint -> parent joint along the tree
     for s in range(1, names.NUM_SEGMENTS):
@@ -90,7 +95,7 @@ def draw_overlay(frame_rgb: np.ndarray, model_mask: np.ndarray, joints_px: np.nd
     for j, n in enumerate(names.JOINTS):
         if joints_in_view[j]:
             cv2.circle(tint, tuple(int(round(v)) for v in joints_px[j]), th + 2, _side_color(n), -1, cv2.LINE_AA)
-    return cv2.cvtColor(tint, cv2.COLOR_BGR2RGB)
+    return tint
 
 
 def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int] | None = None,
