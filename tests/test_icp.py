@@ -202,6 +202,55 @@ def test_tracking_walk_with_a_different_model():
     assert off.mean() < 0.005
 
 
+def _ray_cast_masks(poses: torch.Tensor, rig) -> torch.Tensor:
+    """(T, C, H, W) exact masks of the posed ellipsoid body of ``procedural_body`` (scale 1):
+    each pixel centre's ray is intersected with every segment's ellipsoid (an independent,
+    analytic renderer)."""
+    from torchmocap.icp import procedural_ellipsoids
+
+    c0, R0, semi = procedural_ellipsoids()
+    W, H = int(rig.sizes[0, 0]), int(rig.sizes[0, 1])
+    v, u = torch.meshgrid(torch.arange(H, dtype=F64), torch.arange(W, dtype=F64), indexing="ij")
+    o, d = rig.pixel_to_ray(torch.stack([u, v], -1).reshape(1, -1, 2).expand(len(rig), -1, -1))
+    out = torch.zeros(poses.shape[0], len(rig), H * W, dtype=torch.bool)
+    for t in range(poses.shape[0]):
+        c = torch.einsum("sij,sj->si", poses[t, :, :3, :3], c0) + poses[t, :, :3, 3]
+        Q = poses[t, :, :3, :3] @ R0
+        for s in range(c.shape[0]):  # |o' + l d'| = 1 in the ellipsoid's unit-sphere coordinates
+            oo, dd = ((o - c[s]) @ Q[s]) / semi[s], (d @ Q[s]) / semi[s]
+            a, b = (dd * dd).sum(-1), 2 * (dd * oo[:, None]).sum(-1)
+            disc = b * b - 4 * a * ((oo * oo).sum(-1)[:, None] - 1)
+            out[t] |= (disc >= 0) & ((-b + disc.clamp(min=0).sqrt()) > 0)
+    return out.reshape(poses.shape[0], len(rig), H, W)
+
+
+def test_tracking_a_carved_hull_with_a_different_model():
+    """Issue 5's tracking test: the hull carved (1 cm, coarse-to-fine) from 8 ray-cast views of a
+    walking ellipsoid body, tracked with a different model (another surface sample, 2 % larger)
+    and the pipeline's pair rejection (10 cm, 45° normals). The repository's anny bodies are
+    tracked in the accuracy benchmark (issue 7), where the subject's own chain dominates."""
+    from torchmocap.cameras import ring_rig
+    from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, surface_points
+
+    T = 8
+    truth_body = procedural_body(6000, seed=1)
+    R, root = _walking(T)
+    truth = forward_kinematics(R, root, truth_body.joints)
+    rig = ring_rig(8, radius=3.5, height=1.5, size=(320, 240))
+    masks = _ray_cast_masks(truth, rig)
+    grid = VoxelGrid.from_bounds([-1.2, -1.2, 0.0], [1.2, 1.2, 2.0], 0.01)
+    sp = surface_points(carve_coarse_to_fine(masks, rig.to(dtype=torch.float32), grid, min_views=8),
+                        max_points=15000, dtype=F64)
+    model = procedural_body(3000, seed=2, scale=1.02)
+    icp = ICPOptions(max_distance=0.10, max_normal_angle=math.radians(45))
+    res = Tracker(model.points, model.labels, model.joints, normals=model.normals,
+                  options=TrackerOptions(icp=icp)).track(sp.points, sp.lengths, sp.normals)
+    err = (res.joint_centers - joint_predictions(truth, truth_body.joints)[0]).norm(dim=-1)
+    print(f"carved hull: {sp.lengths.tolist()} points; joint-centre error mean {err.mean() * 1000:.1f} mm, "
+          f"max {err.max() * 1000:.1f} mm")
+    assert res.valid.all() and err.mean() < 0.01
+
+
 def test_hard_joint_mode_holds_joints():
     T = 4
     hull, _ = _walk_data(T, n_hull=3000)

@@ -91,6 +91,7 @@ __all__ = [
     "heading_from_trajectory",
     "forward_kinematics",
     "procedural_body",
+    "procedural_ellipsoids",
 ]
 
 
@@ -1639,6 +1640,40 @@ _SEGMENT_SHAPES = {
 }
 
 
+def procedural_ellipsoids(dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The rest-pose ellipsoids of :func:`procedural_body` (scale 1), one per segment.
+
+    Returns:
+        centres (S, 3), rotations (S, 3, 3) (columns: forward, side, long axis) and semi-axes
+        (S, 3) along those columns; a point x is inside segment s's ellipsoid when
+        ``|((x - c_s) @ R_s) / semi_s| < 1``.
+    """
+    from torchmocap.names import SEGMENTS
+
+    f64 = torch.float64
+
+    def pt(v):
+        return torch.tensor(_REST_JOINTS[v] if isinstance(v, str) else v, dtype=f64)
+
+    cs, Rs, sms = [], [], []
+    for s in SEGMENTS:
+        a, b, (wf, ws) = _SEGMENT_SHAPES[s]
+        a, b = pt(a), pt(b)
+        axis = b - a
+        half = 0.5 * float(axis.norm())
+        u = axis / axis.norm()
+        ref = torch.tensor([1.0, 0.0, 0.0], dtype=f64)
+        if abs(float(u @ ref)) > 0.9:
+            ref = torch.tensor([0.0, 0.0, 1.0], dtype=f64)
+        fdir = ref - (ref @ u) * u
+        fdir = fdir / fdir.norm()
+        sdir = torch.linalg.cross(u, fdir)
+        Rs.append(torch.stack([fdir, sdir, u], 1))  # columns: forward, side, long axis
+        sms.append(torch.tensor([wf, ws, half], dtype=f64))
+        cs.append(0.5 * (a + b))
+    return torch.stack(cs).to(dtype), torch.stack(Rs).to(dtype), torch.stack(sms).to(dtype)
+
+
 def procedural_body(
     num_points: int = 3000,
     seed: int = 0,
@@ -1663,31 +1698,13 @@ def procedural_body(
     Returns:
         :class:`ProceduralBody`.
     """
-    from torchmocap.names import JOINTS, SEGMENTS
+    from torchmocap.names import JOINTS
 
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     jts = torch.tensor([_REST_JOINTS[j] for j in JOINTS], dtype=f64)
-
-    def pt(v):
-        return torch.tensor(_REST_JOINTS[v] if isinstance(v, str) else v, dtype=f64)
-
-    frames = []
-    for s in SEGMENTS:
-        a, b, (wf, ws) = _SEGMENT_SHAPES[s]
-        a, b = pt(a), pt(b)
-        axis = b - a
-        half = 0.5 * float(axis.norm())
-        u = axis / axis.norm()
-        ref = torch.tensor([1.0, 0.0, 0.0], dtype=f64)
-        if abs(float(u @ ref)) > 0.9:
-            ref = torch.tensor([0.0, 0.0, 1.0], dtype=f64)
-        fdir = ref - (ref @ u) * u
-        fdir = fdir / fdir.norm()
-        sdir = torch.linalg.cross(u, fdir)
-        Rloc = torch.stack([fdir, sdir, u], 1)  # columns: forward, side, long axis
-        semi = torch.tensor([wf, ws, half], dtype=f64)
-        frames.append((0.5 * (a + b), Rloc, semi))
+    cs, Rs, sms = procedural_ellipsoids()
+    frames = list(zip(cs, Rs, sms))
     areas = torch.tensor([float(4 * math.pi * ((sm[0] * sm[1]) ** 1.6 + (sm[0] * sm[2]) ** 1.6 + (sm[1] * sm[2]) ** 1.6) / 3) ** (1 / 1.6) for _, _, sm in frames])
     n_seg = torch.round(areas / areas.sum() * num_points).long().clamp(min=20)
     P, N, Lb = [], [], []
