@@ -482,9 +482,11 @@ class _Model:
         centroids: (S, 3) rest centroids.
         S: number of segments.
         normals: (M, 3) rest model normals (float64), optional.
+        hinges: soft hinges ``(pairs (K, 2), axes (K, 3), weights (K,))`` (float64), optional:
+            both segments' images of each axis are posed with the rest (directions, ``h = 0``).
     """
 
-    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None):
+    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None, hinges=None):
         f64 = torch.float64
         dev = points.device
         M = self.M = points.shape[0]
@@ -504,6 +506,17 @@ class _Model:
         ]
         if normals is not None:
             parts.append((normals, 0.0, labels))
+        self.K = 0
+        if hinges is not None:
+            h_pairs, h_axes, h_w = hinges
+            self.K = h_pairs.shape[0]
+            self.hpc = torch.cat([h_pairs[:, 0], h_pairs[:, 1]])  # (2K,)
+            parts.append((torch.cat([h_axes, h_axes]).to(f64), 0.0, self.hpc))
+            kr = torch.arange(self.K, device=dev)
+            self.hrow = torch.cat([kr * S + h_pairs[:, 0], kr * S + h_pairs[:, 1]])
+            self.hsign = torch.cat([torch.ones(self.K, dtype=f64, device=dev),
+                                    -torch.ones(self.K, dtype=f64, device=dev)])[:, None]
+            self.hw = h_w.to(f64).repeat_interleave(3)  # (3K,)
         C = sum(v.shape[0] for v, _, _ in parts)
         vh = torch.cat([torch.cat([v, torch.full_like(v[:, :1], h)], 1) for v, h, _ in parts])  # (C, 4)
         seg = torch.cat([s for _, _, s in parts])
@@ -515,6 +528,7 @@ class _Model:
             o.append(o[-1] + v.shape[0])
         self.s_posed, self.s_d, self.s_cen, self.s_pred, self.s_u = (slice(o[i], o[i + 1]) for i in range(5))
         self.s_normals = slice(o[5], o[6]) if normals is not None else None
+        self.s_hinge = slice(o[-2], o[-1]) if hinges is not None else None
         self.onehotT = torch.zeros(M, S, dtype=f64, device=dev).scatter_(1, labels[:, None], 1.0)
         self.ones = torch.ones(1, 1, M, dtype=f64, device=dev)
         fi, fk, L, Ku, Ki = _constants()
@@ -540,17 +554,21 @@ class _Model:
     def predictions(self, Y):
         return Y[:, :, self.s_pred].transpose(1, 2)
 
-    def joint_jacobian(self, u: torch.Tensor, rows: torch.Tensor, sign: torch.Tensor | None) -> torch.Tensor:
-        """Dense Jacobian of the 2J predictions with lever arms ``u`` (B, 2J, 3).
+    def joint_jacobian(self, u: torch.Tensor, rows: torch.Tensor, sign: torch.Tensor | None,
+                       translation: bool = True) -> torch.Tensor:
+        """Dense Jacobian of 2K posed vectors with lever arms ``u`` (B, 2K, 3), proximal then distal.
 
-        With ``sign`` (2J, 1): the joint residuals ``a_p - a_c``, (B, 3J, 6S); without: one
-        residual per prediction (anchors), (B, 6J, 6S).
+        With ``sign`` (2K, 1): the K differences ``proximal - distal`` (joint residuals, hinge
+        residuals), (B, 3K, 6S); without: one residual per vector (anchors), (B, 6K, 6S).
+        ``translation=False`` for directions (hinge axes), which the translations do not move.
         """
         B, K = u.shape[:2]
-        blk = u @ self.Ku + self.Ki  # (B, K, 18): [-skew(u), I]
+        blk = u @ self.Ku  # (B, K, 18): [-skew(u), 0]
+        if translation:
+            blk = blk + self.Ki  # [-skew(u), I]
         if sign is not None:
             blk = blk * sign
-        n = (K if sign is None else self.J) * self.S  # table rows: S per joint (or per prediction)
+        n = (K if sign is None else K // 2) * self.S  # table rows: S per residual block
         Jd = torch.zeros(B, n, 18, dtype=u.dtype, device=u.device).index_copy_(1, rows, blk)
         return Jd.reshape(B, n // self.S, self.S, 3, 6).transpose(2, 3).reshape(B, 3 * (n // self.S), 6 * self.S)
 
@@ -613,6 +631,23 @@ def _anchor_eq(m: _Model, Y, anchors, anchor_weights):
     w = torch.cat([anchor_weights, anchor_weights], 1).repeat_interleave(3, dim=1)  # (B, 6J)
     JaW = (Ja * w[..., None]).transpose(1, 2)
     return JaW @ Ja, (JaW @ r)[..., 0], (w * r[..., 0] * r[..., 0]).sum(-1)
+
+
+def _hinge_eq(m: _Model, Y):
+    """The soft hinges' ``J^T J``, ``J^T r`` and cost from precomputed parts (float64)."""
+    B, K = Y.shape[0], m.K
+    u = Y[:, :, m.s_hinge].transpose(1, 2)  # (B, 2K, 3)
+    r = (u[:, :K] - u[:, K:]).reshape(B, 3 * K, 1)
+    Jh = m.joint_jacobian(u, m.hrow, m.hsign, translation=False)  # (B, 3K, 6S)
+    JhW = (Jh * m.hw[:, None]).transpose(1, 2)
+    return JhW @ Jh, (JhW @ r)[..., 0], (m.hw * r[..., 0] * r[..., 0]).sum(-1)
+
+
+def _hinge_cost(m: _Model, Y):
+    """The soft hinges' cost (B,) at the posed vectors ``Y``."""
+    u = Y[:, :, m.s_hinge]
+    r = u[:, :, :m.K] - u[:, :, m.K:]  # (B, 3, K)
+    return (m.hw.view(m.K, 3).T * r * r).sum((1, 2))
 
 
 def normal_equations(
@@ -685,38 +720,13 @@ def anchor_terms(
     Returns:
         JtJ (B, 6S, 6S), Jtr (B, 6S) and cost (B,), float64.
     """
-    B, S = poses.shape[:2]
+    S = poses.shape[1]
     f64 = torch.float64
     dev = poses.device
-    P64 = poses.to(f64)
-    J = pairs.shape[0]
-    centers = _posed_centroids(P64, centroids.to(f64))
-    a_p, a_c = joint_predictions(P64, joints, pairs)
-    y = anchors.to(f64)
-    w = anchor_weights.to(f64)
-    blocks = torch.zeros(B, S, S, 6, 6, dtype=f64, device=dev)
-    g = torch.zeros(B, S, 6, dtype=f64, device=dev)
-    cost = torch.zeros(B, dtype=f64, device=dev)
-    eye = torch.eye(3, dtype=f64, device=dev).expand(B, J, 3, 3)
-    Bi = torch.arange(B, device=dev)[:, None].expand(B, J)
-    for k in (0, 1):
-        a = a_p if k == 0 else a_c
-        seg = pairs[:, k]
-        Jk = torch.cat([-_skew(a - centers[:, seg]), eye], -1)  # (B, J, 3, 6)
-        r = a - y
-        se = seg[None].expand(B, J)
-        blocks.index_put_((Bi, se, se), w[..., None, None] * Jk.transpose(-1, -2) @ Jk, accumulate=True)
-        g.index_put_((Bi, se), w[..., None] * torch.einsum("bjki,bjk->bji", Jk, r), accumulate=True)
-        cost = cost + (w * (r * r).sum(-1)).sum(-1)
-    return blocks.permute(0, 1, 3, 2, 4).reshape(B, 6 * S, 6 * S), g.reshape(B, 6 * S), cost
-
-
-def anchor_cost(poses, joints, pairs, anchors, anchor_weights) -> torch.Tensor:
-    """The anchor term A (B,) of :func:`anchor_terms` at ``poses`` (float64)."""
-    a_p, a_c = joint_predictions(poses.to(torch.float64), joints, pairs)
-    y = anchors.to(torch.float64)
-    w = anchor_weights.to(torch.float64)
-    return (w * (((a_p - y) ** 2).sum(-1) + ((a_c - y) ** 2).sum(-1))).sum(-1)
+    none = torch.zeros(0, 3, dtype=f64, device=dev)
+    jw = torch.ones(pairs.shape[0], dtype=f64, device=dev)
+    m = _Model(none, torch.zeros(0, dtype=torch.long, device=dev), joints, pairs, jw, centroids, S)
+    return _anchor_eq(m, m.pose(poses.to(f64)), anchors.to(f64), anchor_weights.to(f64))
 
 
 # --------------------------------------------------------------------------------------------
@@ -950,8 +960,6 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
         prior_R = prior_poses[..., :3, :3].to(device=dev, dtype=f64)
 
     if hinges is not None:
-        from .priors import hinge_cost, hinge_terms
-
         h_pairs, h_axes, h_w = hinges
         check_shape(h_pairs, ["K", "2"], "hinges pairs")
         check_shape(h_axes, [str(h_pairs.shape[0]), "3"], "hinges axes")
@@ -961,7 +969,7 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
     def prior_residual(p):
         return roma.rotmat_to_rotvec(p[..., :3, :3] @ prior_R.transpose(-1, -2))  # (B, S, 3)
 
-    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn)
+    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn, hinges)
     M = P64.shape[0]
     y2 = None if anchors is None else torch.cat([anchors, anchors], 1)  # (B, 2J, 3)
     w2 = None if anchors is None else torch.cat([anchor_weights, anchor_weights], 1)
@@ -981,8 +989,8 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
             c = c + (w2 * (ra * ra).sum(-1)).sum(-1)
         if use_prior:
             c = c + prior_weight * (prior_residual(p) ** 2).sum((-1, -2))
-        if hinges is not None:
-            c = c + hinge_cost(p, *hinges)
+        if m.K:
+            c = c + _hinge_cost(m, Y)
         return c, pts, Y
 
     def correspond(p, Y=None):
@@ -1040,8 +1048,8 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
             JtJ = JtJ + prior_diag
             g = g + torch.cat([prior_weight * rr, torch.zeros_like(rr)], -1).reshape(B, 6 * S)
             cost = cost + prior_weight * (rr ** 2).sum((-1, -2))
-        if hinges is not None:
-            H_h, H_g, H_c = hinge_terms(poses, *hinges)
+        if m.K:
+            H_h, H_g, H_c = _hinge_eq(m, Y)
             JtJ, g, cost = JtJ + H_h, g + H_g, cost + H_c
         finite = torch.isfinite(cost) & torch.isfinite(g).all(-1) & torch.isfinite(JtJ).flatten(1).all(-1)
         diverged |= ~finite
@@ -1417,15 +1425,17 @@ class Tracker:
 
     def _solve(self, hull, lengths, normals, init, iterations, symmetric=None, anchors=None,
                prior_poses=None, prior_weight=0.0, **changes):
-        """One :func:`solve_pose` with the tracker's model (and hinges) and changed options."""
+        """One :func:`solve_pose` with the tracker's model (and hinges) and changed options; a
+        one-frame hull (and its lengths, normals, anchors) is shared by the K starts of ``init``."""
         opt = replace(self.icp, max_iterations=iterations, **changes)
         if symmetric is not None:
             opt = replace(opt, symmetric=symmetric)
         K = init.shape[0]
         y, w = (None, None) if anchors is None else (anchors[0].expand(K, -1, -1), anchors[1].expand(K, -1))
         return solve_pose(
-            self.points, self.labels, self.joints, hull, lengths, init,
-            model_normals=self.normals, hull_normals=normals,
+            self.points, self.labels, self.joints, hull.expand(K, -1, -1),
+            None if lengths is None else lengths.expand(K), init,
+            model_normals=self.normals, hull_normals=None if normals is None else normals.expand(K, -1, -1),
             joint_weights=self.joint_weights, options=opt, anchors=y, anchor_weights=w,
             prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges,
         )
@@ -1505,46 +1515,33 @@ class Tracker:
                 soft[f] = prev if prev is not None else rest
                 continue
             A = None if anchors is None else (anchors[f:f + 1].to(dev), anchor_weights[f:f + 1].to(dev))
-            if prev is None and start_poses is not None:
-                init = start_poses[f][None]
-                if o.first_frame_coarse_iterations > 0:
-                    init = self._solve(
-                        hull[f:f + 1], L, Hn, init, o.first_frame_coarse_iterations, True, anchors=A,
-                        w_G=max(self.icp.w_G, o.first_frame_joint_weight),
-                        max_distance=max(self.icp.max_distance if math.isfinite(self.icp.max_distance) else 0.0, 0.3),
-                        max_normal_angle=None,
-                    ).poses
-                sol = self._solve(hull[f:f + 1], L, Hn, init, o.first_frame_iterations,
-                                  self.icp.symmetric or o.first_frame_symmetric, anchors=A)
-            elif prev is None:
-                heading = None
-                if o.init == "centroid":
-                    heading = heading_from_trajectory(centers, usable, o.min_travel)
-                    if heading is None:
-                        warnings.append(f"frame {f}: centre moved < {o.min_travel} m, heading from {o.num_hypotheses} hypotheses")
-                if heading is not None:
-                    yaws = torch.tensor([heading - model_heading], dtype=dt, device=dev)
+            H1 = hull[f:f + 1]
+            if prev is None:
+                if start_poses is not None:
+                    init = start_poses[f][None]
                 else:
-                    yaws = yaw_hypotheses(o.num_hypotheses, centers)
-                K = yaws.shape[0]
-                init = centroid_alignment(model_center, centers[f].expand(K, 3), yaws)
-                hk = hull[f:f + 1].expand(K, -1, -1)
-                lk = None if L is None else L.expand(K)
-                nk = None if Hn is None else Hn.expand(K, -1, -1)
+                    heading = None
+                    if o.init == "centroid":
+                        heading = heading_from_trajectory(centers, usable, o.min_travel)
+                        if heading is None:
+                            warnings.append(f"frame {f}: centre moved < {o.min_travel} m, heading from {o.num_hypotheses} hypotheses")
+                    if heading is not None:
+                        yaws = torch.tensor([heading - model_heading], dtype=dt, device=dev)
+                    else:
+                        yaws = yaw_hypotheses(o.num_hypotheses, centers)
+                    init = centroid_alignment(model_center, centers[f].expand(yaws.shape[0], 3), yaws)
                 if o.first_frame_coarse_iterations > 0:
                     # coarse stage from the rough alignment: nearly rigid joints, both matching
                     # directions, a wide distance gate and no normal test (a wide basin); the
                     # regular soft-joint solve then starts from it
-                    coarse = self._solve(
-                        hk, lk, nk, init, o.first_frame_coarse_iterations, True,
+                    init = self._solve(
+                        H1, L, Hn, init, o.first_frame_coarse_iterations, True, anchors=A,
                         w_G=max(self.icp.w_G, o.first_frame_joint_weight),
                         max_distance=max(self.icp.max_distance if math.isfinite(self.icp.max_distance) else 0.0, 0.3),
                         max_normal_angle=None,
-                    )
-                    init = coarse.poses
-                sol = self._solve(hk, lk, nk, init, o.first_frame_iterations,
+                    ).poses
+                sol = self._solve(H1, L, Hn, init, o.first_frame_iterations,
                                   self.icp.symmetric or o.first_frame_symmetric, anchors=A)
-                sol = _best_of(sol)
             else:
                 init = prev[None]
                 if o.constant_velocity and prev2 is not None:
@@ -1554,10 +1551,8 @@ class Tracker:
                 K = init.shape[0]
                 prior = {} if o.temporal_weight <= 0 else {"prior_poses": init[:1].expand(K, -1, -1, -1),
                                                             "prior_weight": o.temporal_weight}
-                sol = self._solve(hull[f:f + 1].expand(K, -1, -1), None if L is None else L.expand(K),
-                                  None if Hn is None else Hn.expand(K, -1, -1), init,
-                                  self.icp.max_iterations, anchors=A, **prior)
-                sol = _best_of(sol)
+                sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, **prior)
+            sol = _best_of(sol)
             if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):
                 warnings.append(f"frame {f}: the fit diverged; previous pose kept")
                 soft[f] = prev if prev is not None else sol.poses[0]

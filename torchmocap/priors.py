@@ -22,13 +22,6 @@ from .errors import check_shape
 __all__ = ["hinge_terms", "hinge_cost", "hinge_angles"]
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(v[..., 0])
-    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
-                        torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
 def _images(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor):
     a = axes.to(poses.dtype)
     u_p = torch.einsum("bkij,kj->bki", poses[:, pairs[:, 0], :3, :3], a)
@@ -56,39 +49,25 @@ def hinge_terms(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor,
                 weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gauss–Newton contributions of the hinge term: ``J^T J`` (B, 6S, 6S), ``J^T r`` (B, 6S)
     and the cost (B,), float64, in the parameterisation of :func:`torchmocap.icp.apply_increment`
-    (per segment ``(dr, dt)``; the hinge touches only the rotations).
+    (per segment ``(dr, dt)``; the hinge touches only the rotations). The solver's own path
+    (``torchmocap.icp._hinge_eq``), here on a model without points or joints.
 
     Args: as :func:`hinge_cost`.
     """
+    from .icp import _hinge_eq, _Model
+
     check_shape(poses, ["B", "S", "4", "4"], "poses")
     check_shape(pairs, ["K", "2"], "pairs")
     check_shape(axes, [str(pairs.shape[0]), "3"], "axes")
-    B, S = poses.shape[:2]
-    K = pairs.shape[0]
+    S = poses.shape[1]
     f64 = torch.float64
-    P = poses.to(f64)
-    u_p, u_c = _images(P, pairs, axes.to(f64))
-    r = u_p - u_c  # (B, K, 3)
-    w = weights.to(device=P.device, dtype=f64)[None, :, None, None]
-    Jp = -_skew(u_p)  # d r / d dr_p
-    Jc = _skew(u_c)  # d r / d dr_c
-    blocks = torch.zeros(B, S, S, 3, 3, dtype=f64, device=P.device)
-    g = torch.zeros(B, S, 3, dtype=f64, device=P.device)
-    Bi = torch.arange(B, device=P.device)[:, None].expand(B, K)
-    p, c = pairs[:, 0][None].expand(B, K), pairs[:, 1][None].expand(B, K)
-    Jpt, Jct = Jp.transpose(-1, -2), Jc.transpose(-1, -2)
-    blocks.index_put_((Bi, p, p), w * Jpt @ Jp, accumulate=True)
-    blocks.index_put_((Bi, c, c), w * Jct @ Jc, accumulate=True)
-    blocks.index_put_((Bi, p, c), w * Jpt @ Jc, accumulate=True)
-    blocks.index_put_((Bi, c, p), w * Jct @ Jp, accumulate=True)
-    g.index_put_((Bi, p), (w * Jpt @ r[..., None])[..., 0], accumulate=True)
-    g.index_put_((Bi, c), (w * Jct @ r[..., None])[..., 0], accumulate=True)
-    full = torch.zeros(B, S, S, 6, 6, dtype=f64, device=P.device)
-    full[..., :3, :3] = blocks
-    G = torch.zeros(B, S, 6, dtype=f64, device=P.device)
-    G[..., :3] = g
-    cost = (w[..., 0, 0] * (r * r).sum(-1)).sum(-1)
-    return full.permute(0, 1, 3, 2, 4).reshape(B, 6 * S, 6 * S), G.reshape(B, 6 * S), cost
+    dev = poses.device
+    none = torch.zeros(0, 3, dtype=f64, device=dev)
+    no_pairs = torch.zeros(0, 2, dtype=torch.long, device=dev)
+    m = _Model(none, torch.zeros(0, dtype=torch.long, device=dev), none, no_pairs,
+               torch.zeros(0, dtype=f64, device=dev), torch.zeros(S, 3, dtype=f64, device=dev), S,
+               hinges=(pairs.to(dev), axes.to(device=dev, dtype=f64), weights.to(device=dev, dtype=f64)))
+    return _hinge_eq(m, m.pose(poses.to(f64)))
 
 
 def hinge_angles(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
