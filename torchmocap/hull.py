@@ -362,7 +362,8 @@ def _children_verdict(tab: _Tables, pijk: torch.Tensor, pb: torch.Tensor, need: 
 
 # ---------------------------------------------------------------------------------------- dense carve
 def carve_dense(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views: int = 2,
-                camera_valid: torch.Tensor | None = None, chunk_voxels: int = 1 << 17) -> VoxelGrid:
+                camera_valid: torch.Tensor | None = None, chunk_voxels: int = 1 << 17,
+                frame_ids: Sequence[int] | None = None) -> VoxelGrid:
     """Carve every voxel of ``grid`` against every camera (batched over frames).
 
     Args:
@@ -372,6 +373,8 @@ def carve_dense(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views:
         min_views: the fewest cameras that must see a kept voxel as foreground (see the module rule).
         camera_valid: (B, C) bool, False where a camera has no data for a frame (treated as unknown).
         chunk_voxels: voxels projected at once (memory about ``chunk_voxels * C * (60 + 2 B)`` bytes).
+        frame_ids: B numbers naming the frames in the warnings (e.g. the capture's frame indices);
+            default 0 .. B-1.
 
     Returns:
         a copy of ``grid`` with ``occupancy`` (B, X, Y, Z), ``valid`` (B,) and ``warnings``.
@@ -396,7 +399,7 @@ def carve_dense(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views:
         seen = inview.unsqueeze(0) & cv  # (B, n, C)
         fg = flat.index_select(1, pix.view(-1)).view(B, n, C) & seen
         occ[:, i0:i1] = _rule(fg, seen, min_views).reshape(B, i1 - i0, Y, Z)
-    return _finish(grid, occ, camera_valid, rig)
+    return _finish(grid, occ, camera_valid, rig, frame_ids=frame_ids)
 
 
 def carve_reference(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views: int = 2,
@@ -518,7 +521,8 @@ def _zeros_bool(shape: tuple[int, ...], device: torch.device) -> torch.Tensor:
 
 def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, levels: int | None = None,
                          min_views: int = 2, camera_valid: torch.Tensor | None = None,
-                         distortion_margin_px: float = 0.25, distortion_guard: float = 0.25) -> VoxelGrid:
+                         distortion_margin_px: float = 0.25, distortion_guard: float = 0.25,
+                         frame_ids: Sequence[int] | None = None) -> VoxelGrid:
     """Carve coarse to fine with summed-area tables; equal voxel for voxel to :func:`carve_dense`.
 
     Level ``l`` (0 = coarsest) has cells of ``s = 2**(levels-1-l)`` finest voxels per side (cells at
@@ -566,6 +570,7 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         camera_valid: (B, C) bool, False where a camera has no data for a frame.
         distortion_margin_px: target pad of the distorted footprint (sets the sampling step), pixels.
         distortion_guard: the guard region's border, as a fraction of the image size.
+        frame_ids: B numbers naming the frames in the warnings; default 0 .. B-1.
 
     Returns:
         a copy of ``grid`` with ``occupancy`` (B, X, Y, Z) bool, ``valid`` (B,) and ``warnings``.
@@ -756,7 +761,7 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         ok = inside.index_select(0, cpair)
         pc = newid.index_select(0, cpair)[ok]
         pb = pb.repeat_interleave(8)[ok]
-    return _finish(grid, occ, camera_valid, rig, warnings, valid=count > 0, faces=touch > 0)
+    return _finish(grid, occ, camera_valid, rig, warnings, valid=count > 0, faces=touch > 0, frame_ids=frame_ids)
 
 
 def _level_tables(tab: _Tables, absR: torch.Tensor, grid: VoxelGrid, s: int):
@@ -779,8 +784,11 @@ _FACES = ["-x", "+x", "-y", "+y", "-z (floor)", "+z"]
 
 def _finish(grid: VoxelGrid, occ: torch.Tensor, camera_valid: torch.Tensor, rig: CameraRig,
             warnings: list[str] | None = None, valid: torch.Tensor | None = None,
-            faces: torch.Tensor | None = None) -> VoxelGrid:
+            faces: torch.Tensor | None = None, frame_ids: Sequence[int] | None = None) -> VoxelGrid:
     warnings = list(warnings or [])
+    ids = list(range(occ.shape[0])) if frame_ids is None else [int(i) for i in frame_ids]
+    if len(ids) != occ.shape[0]:
+        raise ShapeError(f"frame_ids: expected {occ.shape[0]} frame ids for the batch, got {len(ids)}")
     if valid is None:
         valid = occ.flatten(1).any(1)
     if faces is None:
@@ -793,13 +801,13 @@ def _finish(grid: VoxelGrid, occ: torch.Tensor, camera_valid: torch.Tensor, rig:
     for f in range(occ.shape[0]):
         missing = [rig.names[c] for c in range(len(rig)) if not bool(cv[f, c])]
         if missing:
-            warnings.append(f"frame {f}: no data from camera(s) {missing}; treated as unknown")
+            warnings.append(f"frame {ids[f]}: no data from camera(s) {missing}; treated as unknown")
         if not bool(val[f]):
-            warnings.append(f"frame {f}: empty hull (no voxel kept); frame marked missing")
+            warnings.append(f"frame {ids[f]}: empty hull (no voxel kept); frame marked missing")
             continue
         touch = [_FACES[i] for i in range(6) if bool(faces[f, i]) and i != 4]
         if touch:
-            warnings.append(f"frame {f}: the hull touches the volume's {', '.join(touch)} face(s); "
+            warnings.append(f"frame {ids[f]}: the hull touches the volume's {', '.join(touch)} face(s); "
                             "the subject may be cut off")
     return grid.with_occupancy(occ, valid, warnings)
 

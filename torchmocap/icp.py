@@ -390,7 +390,6 @@ def jacobian(
     jw = _joint_weights(1.0, joint_weights, J, poses)
     centers = _posed_centroids(poses, centroids)
     posed = transform_points(poses, points, labels)
-    bidx = torch.arange(B, device=poses.device)[:, None]
     y = _gather_rows(posed, corr.src)
     seg = labels.index_select(0, corr.src.reshape(-1)).reshape(corr.src.shape)  # (B, P)
     P = y.shape[1]

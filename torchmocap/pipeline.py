@@ -14,7 +14,6 @@ down-sampled to at most :data:`IOU_MAX_SIDE` pixels per side for the model-vs-ma
 from __future__ import annotations
 
 import math
-import re
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -301,14 +300,14 @@ class Pipeline:
                 bmax[2] = bmin[2] + ext[2]
         return VoxelGrid.from_bounds(bmin.tolist(), bmax.tolist(), h.voxel_size), warn
 
-    def carve(self, masks: torch.Tensor, rig: CameraRig, grid):
-        """Carve (B, C, H, W) masks into the grid (dense or coarse-to-fine per the config)."""
+    def carve(self, masks: torch.Tensor, rig: CameraRig, grid, frame_ids: Sequence[int] | None = None):
+        """Carve (B, C, H, W) masks into the grid (dense or coarse-to-fine per the config);
+        ``frame_ids`` name the frames in the carve's warnings (default 0 .. B-1)."""
         from .hull import carve_coarse_to_fine, carve_dense
 
         rig = rig.to(self.device, self.dtype)
-        if self.config.hull.coarse_to_fine:
-            return carve_coarse_to_fine(masks, rig, grid, min_views=self.config.hull.min_views)
-        return carve_dense(masks, rig, grid, min_views=self.config.hull.min_views)
+        carve = carve_coarse_to_fine if self.config.hull.coarse_to_fine else carve_dense
+        return carve(masks, rig, grid, min_views=self.config.hull.min_views, frame_ids=frame_ids)
 
     def hulls(self, capture, indices: np.ndarray | None = None) -> HullSequence:
         """Silhouettes and hulls of every selected frame, streamed by batches."""
@@ -330,15 +329,14 @@ class Pipeline:
             masks = self.silhouettes(capture, idx, state)
             self._tic("silhouettes", t0)
             t0 = time.perf_counter()
-            carved = self.carve(masks, rig, grid)
+            carved = self.carve(masks, rig, grid, frame_ids=idx)
             sp = surface_points(carved, max_points=self.config.hull.max_surface_points, dtype=self.dtype)
             if self.config.hull.surface_offset:
                 # boundary-voxel centres lie on average half a voxel inside the carved surface
                 sp = sp._replace(points=sp.points + sp.normals * (self.config.hull.surface_offset * grid.voxel_size))
             st = hull_stats(carved, dtype=self.dtype)
             self._tic("hull", t0)
-            # the carve numbers frames within the batch: name the capture's frames instead
-            warnings += [re.sub(r"^frame (\d+):", lambda m: f"frame {idx[int(m.group(1))]}:", w) for w in carved.warnings]
+            warnings += carved.warnings
             for b in range(len(idx)):
                 n = int(sp.lengths[b])
                 pts.append(sp.points[b, :n])
