@@ -282,12 +282,9 @@ def validate(cfg: RunConfig) -> None:
     if cfg.icp.init == "landmarks" and cfg.silhouettes.method != "mediapipe":
         raise ConfigError("config key 'icp.init': 'landmarks' needs silhouettes.method=mediapipe (the "
                           f"landmarks come from its pose model), got silhouettes.method={cfg.silhouettes.method!r}")
-    if cfg.icp.knee_hinge_weight < 0:
-        raise ConfigError(f"config key 'icp.knee_hinge_weight' must be >= 0, got {cfg.icp.knee_hinge_weight}")
-    if cfg.icp.temporal_weight < 0:
-        raise ConfigError(f"config key 'icp.temporal_weight' must be >= 0, got {cfg.icp.temporal_weight}")
-    if cfg.icp.landmark_weight < 0:
-        raise ConfigError(f"config key 'icp.landmark_weight' must be >= 0, got {cfg.icp.landmark_weight}")
+    for key in ("knee_hinge_weight", "temporal_weight", "landmark_weight"):
+        if getattr(cfg.icp, key) < 0:
+            raise ConfigError(f"config key 'icp.{key}' must be >= 0, got {getattr(cfg.icp, key)}")
     if cfg.icp.landmark_smooth > 1 and cfg.icp.landmark_smooth % 2 == 0:
         raise ConfigError(f"config key 'icp.landmark_smooth' must be odd (or 0/1: off), got {cfg.icp.landmark_smooth}")
     for j in cfg.icp.joint_weights:

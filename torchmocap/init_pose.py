@@ -261,16 +261,21 @@ def start_poses(points: torch.Tensor, rest_joints: torch.Tensor, smooth_window: 
         (T, S, 4, 4) poses, dtype and device of ``points``.
     """
     check_shape(points, ["T", "33", "3"], "points")
-    X = points
-    if smooth_window > 1 and points.shape[0] >= smooth_window:
-        if smooth_window % 2 == 0:
-            raise TorchmocapError(f"start_poses: smooth_window must be odd, got {smooth_window}")
-        from scipy.signal import savgol_filter
-
-        X = torch.from_numpy(savgol_filter(points.detach().cpu().double().numpy(), smooth_window, 2, axis=0))
-        X = X.to(points)
+    X = _smooth_landmarks(points, smooth_window, "start_poses")
     return torch.stack([poses_from_joints(rest_joints, joints_from_landmarks(X[t], rest_joints))
                         for t in range(X.shape[0])])
+
+
+def _smooth_landmarks(points: torch.Tensor, window: int, who: str) -> torch.Tensor:
+    """Savitzky–Golay smoothing (order 2, ``window`` frames) of (T, 33, 3) landmarks along time;
+    unchanged for ``window`` <= 1 or a sequence shorter than the window."""
+    if window <= 1 or points.shape[0] < window:
+        return points
+    if window % 2 == 0:
+        raise TorchmocapError(f"{who}: smooth_window must be odd, got {window}")
+    from scipy.signal import savgol_filter
+
+    return torch.from_numpy(savgol_filter(points.detach().cpu().double().numpy(), window, 2, axis=0)).to(points)
 
 
 def sequence_from_landmarks(
@@ -336,13 +341,7 @@ def sequence_from_landmarks(
             continue
         for d in range(3):
             Xn[:, k, d] = np.interp(tt, tt[good], Xn[good, k, d])
-    Xs = torch.from_numpy(Xn)
-    if smooth_window > 1 and T >= smooth_window:
-        if smooth_window % 2 == 0:
-            raise TorchmocapError(f"landmarks: smooth_window must be odd, got {smooth_window}")
-        from scipy.signal import savgol_filter
-
-        Xs = torch.from_numpy(savgol_filter(Xn, smooth_window, 2, axis=0))
+    Xs = _smooth_landmarks(torch.from_numpy(Xn), smooth_window, "landmarks")
     r = rest_joints.detach().cpu().double()
     joints = torch.stack([joints_from_landmarks(Xs[t], r) for t in range(T)])
     poses = torch.stack([poses_from_joints(r, joints[t]) for t in range(T)])
