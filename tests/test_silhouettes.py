@@ -420,3 +420,15 @@ def test_mediapipe_on_demo_video():
         rows = np.flatnonzero(masks[i, 0].numpy().any(1))
         assert rows.max() - rows.min() > 0.3 * frames.shape[-2]  # a standing person spans much of the height
     assert (mask_iou(masks, raw) > 0.95).all()
+
+
+def test_landmark_pixels_uses_pixel_centres():
+    """MediaPipe's normalised x in [0, 1] spans the image's edges: x = 0.5 is the image centre,
+    (W - 1) / 2 in OpenCV pixel-centre coordinates."""
+    from types import SimpleNamespace
+
+    lms = SimpleNamespace(landmark=[SimpleNamespace(x=0.5, y=0.25, visibility=0.9),
+                                    SimpleNamespace(x=0.0, y=1.0, visibility=0.1)])
+    px, vis = silhouettes.landmark_pixels(lms, 640, 480)
+    np.testing.assert_allclose(px, [[319.5, 119.5], [-0.5, 479.5]])
+    np.testing.assert_allclose(vis, [0.9, 0.1])

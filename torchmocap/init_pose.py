@@ -56,7 +56,7 @@ def detect_landmarks(frames: torch.Tensor, sizes: torch.Tensor, model_complexity
         pixels (C, 33, 2) float64 and visibility (C, 33) float64 in [0, 1] (0 where no person
         was found).
     """
-    from .silhouettes import _import_mediapipe
+    from .silhouettes import _import_mediapipe, landmark_pixels
 
     check_shape(frames, ["C", "3", "H", "W"], "frames")
     mp_pose = _import_mediapipe()
@@ -70,9 +70,7 @@ def detect_landmarks(frames: torch.Tensor, sizes: torch.Tensor, model_complexity
             res = pose.process(img)
             if res.pose_landmarks is None:
                 continue
-            for k, lm in enumerate(res.pose_landmarks.landmark):
-                px[c, k] = (lm.x * w - 0.5, lm.y * h - 0.5)
-                vis[c, k] = lm.visibility
+            px[c], vis[c] = landmark_pixels(res.pose_landmarks, w, h)
     return torch.from_numpy(px), torch.from_numpy(vis)
 
 

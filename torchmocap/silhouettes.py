@@ -661,6 +661,14 @@ def _import_mediapipe():
     return mp_pose
 
 
+def landmark_pixels(pose_landmarks, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """MediaPipe's normalised pose landmarks as OpenCV pixels (33, 2) (pixel centres at integers)
+    and their visibility (33,), for an image of ``width`` x ``height``."""
+    lms = pose_landmarks.landmark
+    xy = np.array([(lm.x * width - 0.5, lm.y * height - 0.5) for lm in lms], dtype=np.float64)
+    return xy, np.array([lm.visibility for lm in lms], dtype=np.float64)
+
+
 class MediaPipeSegmenter:
     """Single-person segmentation with MediaPipe's legacy Pose solution (BlazePose + mask).
 
@@ -753,9 +761,7 @@ class MediaPipeSegmenter:
                 if result.segmentation_mask is not None:
                     out[i, j] = result.segmentation_mask
                 if result.pose_landmarks is not None:
-                    for k, lm in enumerate(result.pose_landmarks.landmark):
-                        px[i, j, k] = (lm.x * w - 0.5, lm.y * h - 0.5)
-                        vis[i, j, k] = lm.visibility
+                    px[i, j], vis[i, j] = landmark_pixels(result.pose_landmarks, w, h)
         self.last_landmarks = (torch.from_numpy(px), torch.from_numpy(vis))
         return torch.from_numpy(out).to(device=frames.device, dtype=dtype)
 
