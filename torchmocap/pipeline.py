@@ -498,12 +498,14 @@ class Pipeline:
     def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
         """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`).
 
-        ``rig`` (the capture's cameras) is needed with ``icp.init=landmarks``.
+        ``rig`` (the capture's cameras) is needed with ``icp.init=landmarks``; the warnings of the
+        landmark triangulation come first in the result's ``warnings``.
         """
         from .icp import Tracker
 
         t0 = time.perf_counter()
         extra: dict[str, Any] = {}
+        warns: list[str] = []
         if self.config.icp.init == "landmarks":
             if rig is None:
                 raise ConfigError("icp.init=landmarks: Pipeline.track needs the capture's rig")
@@ -511,7 +513,6 @@ class Pipeline:
             extra = {"start_poses": start}
             if self.config.icp.landmark_weight > 0:
                 extra.update(anchors=obs, anchor_weights=aw)
-            hulls.warnings.extend(warns)
         pts, nrm, lab = self.model_points(model)
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
         for j, w in self.config.icp.joint_weights.items():
@@ -536,7 +537,7 @@ class Pipeline:
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **extra)
         self.tracked_joints = joints
         self._tic("track", t0)
-        return res
+        return res._replace(warnings=warns + list(res.warnings))
 
     def angles(self, model, poses: torch.Tensor) -> dict[str, np.ndarray]:
         """Lower-limb joint angles (degrees) of tracked poses (T, S, 4, 4)."""
