@@ -108,12 +108,12 @@ class SilhouetteParams:
     silhouette by a one-pixel ring (IoU 0.91 instead of 1.0), so the opening handles noise."""
 
     opening_radius: int = 1
-    """Disc radius (pixels at ``reference_size``) of the morphological opening that removes
-    speckle; 0 disables it."""
+    """Disc radius (pixels; pixels at ``reference_size`` when that is set) of the morphological
+    opening that removes speckle; 0 disables it."""
 
     closing_radius: int = 3
-    """Disc radius (pixels at ``reference_size``) of the closing that bridges thin gaps; 0
-    disables it."""
+    """Disc radius (pixels; pixels at ``reference_size`` when that is set) of the closing that
+    bridges thin gaps; 0 disables it."""
 
     reference_size: int = 0
     """0 (the default): the radii above are pixels. Otherwise they are pixels of an image whose
@@ -509,8 +509,8 @@ def clean_masks(
     Usable on background-subtraction output, learned-segmenter output or the capture's
     ``silhouettes/`` masks. Only the ``opening_radius``, ``closing_radius``,
     ``reference_size``, ``component_ratio``, ``min_component_area``, ``fill_holes``,
-    ``max_hole_fraction`` and ``backend`` fields of ``params`` are used. The disc radii are
-    scaled to the image size by :func:`scaled_radius`.
+    ``max_hole_fraction`` and ``backend`` fields of ``params`` are used. With a
+    ``reference_size`` the disc radii are scaled to the image size by :func:`scaled_radius`.
 
     Args:
         masks: ``(B, C, H, W)`` (any leading dims), bool or numeric (non-zero = person).
