@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         res = plot_figure2(load_repository(args.out), args.ansur, out)
         for sex, r in res.items():
             for kind, t in r.items():
-                print(f"{sex:6s} {kind:7s}: repo slope {t['repo_slope']:.3f}, ANSUR slope "
+                print(f"{sex:6s} {kind:13s}: repo slope {t['repo_slope']:.3f}, ANSUR slope "
                       f"{t['pop_slope']:.3f}, trend - regression {t['z'].min():+.2f}..."
                       f"{t['z'].max():+.2f} residual SD (SD {t['resid_sd_mm']:.1f} mm), "
                       f"{t['repo_mm'][0] - t['pop_mm'][0]:+.0f}..."

@@ -382,19 +382,172 @@ def test_repository_spans_the_population_statures(repo, ansur):
         assert st.min() <= lo and st.max() >= hi, sex
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known gap, see docs/body_models.md: anny's upper arm is short for its stature; the mesh "
-    "acromion-radiale trend lies ~2.8-3.7 residual SD (29-39 mm) below ANSUR II's regression"))
-def test_fig2_upper_arm_trend_within_population(repo, ansur):
+@pytest.fixture(scope="module")
+def hanging_arm(repo):
+    """The Figure 2 measure of every model, both sides (arms hanging, ANSUR landmark rule)."""
+    return {side: repo.acromion_radiale(side) for side in ("left", "right")}
+
+
+def test_fig2_upper_arm_trend_within_population(repo, ansur, hanging_arm):
+    """The repository's acromion–radiale in ANSUR II's posture (arms hanging, elbows straight)
+    trends within ±2 residual SD of ANSUR II's regression at every stature it spans."""
     from torchmocap.body.build import trend_vs_population
 
-    surface = repo.landmark_distance("left_acromion", "left_radiale",
-                                     along=("left_shoulder", "left_elbow"))
     for sex in ("male", "female"):
         m = repo.sex == sex
-        t = trend_vs_population(repo.stature[m], surface[m], ansur[sex]["stature"],
+        t = trend_vs_population(repo.stature[m], hanging_arm["left"][m], ansur[sex]["stature"],
                                 ansur[sex]["acromionradialelength"])
         assert np.all(np.abs(t["z"]) <= 2.0), (sex, t["z"].min(), t["z"].max())
+
+
+def test_fig2_measure_is_symmetric_and_equals_posing_one_model(repo, hanging_arm):
+    """The batched measure equals the per-model path through ArticulatedModel.pose_lbs /
+    posed_joints (the repository's own skinning), and anny's symmetric body gives the same
+    length on both sides."""
+    from torchmocap.body import build
+
+    # measured: mean |right - left| 0.09 mm, at most 1.9 mm (the heaviest, most muscular women)
+    diff = np.abs(hanging_arm["right"] - hanging_arm["left"])
+    assert diff.mean() < 2e-4 and diff.max() < 2.5e-3
+    ref = build.reference_model_index(repo.phenotype)
+    assert ref == 28 and np.allclose(repo.phenotype[ref, :6], build.REFERENCE_PHENOTYPE, atol=0.02)
+
+    def posed(i):
+        m = repo.model(i, dtype=torch.float64)
+        T = build.hanging_arm_poses(m.joints)
+        return m.pose_lbs(T).numpy(), m.posed_joints(T).numpy()
+
+    marks = build.ansur_landmarks(*posed(ref), repo.faces)
+    for i in (ref, 100):
+        v, j = posed(i)
+        for side in ("left", "right"):
+            a, r = (np.einsum("kc,k->c", v[repo.faces[marks[f"{side}_{n}"][0]]],
+                              marks[f"{side}_{n}"][1]) for n in ("acromion", "radiale"))
+            axis = j[names.JOINT_INDEX[f"{side}_elbow"]] - j[names.JOINT_INDEX[f"{side}_shoulder"]]
+            length = abs((r - a) @ axis) / np.linalg.norm(axis)
+            assert length == pytest.approx(hanging_arm[side][i], abs=1e-9)
+            assert 0.25 < length < 0.45
+
+
+def test_hanging_arm_poses_vertical_straight_and_rigid(repo):
+    from torchmocap.body import build
+
+    m = repo.model(100, dtype=torch.float64)
+    T = build.hanging_arm_poses(m.joints)
+    assert T.shape == (names.NUM_SEGMENTS, 4, 4)
+    j = m.posed_joints(T)
+    torch.testing.assert_close(build.posed_joint_centres(T, m.joints), j, atol=1e-12, rtol=0)
+    down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+    J = names.JOINT_INDEX
+    arm_segments = []
+    for side in ("left", "right"):
+        sh, el, wr = (J[f"{side}_{n}"] for n in ("shoulder", "elbow", "wrist"))
+        upper, fore = j[el] - j[sh], j[wr] - j[el]
+        torch.testing.assert_close(upper / upper.norm(), down, atol=1e-6, rtol=0)  # vertical
+        torch.testing.assert_close(fore / fore.norm(), down, atol=1e-6, rtol=0)  # elbow straight
+        torch.testing.assert_close(j[sh], m.joints[sh], atol=1e-12, rtol=0)
+        # the forearm moves as one with the hand (the wrist it carries lands on the posed wrist)
+        fore_pose = T[names.SEGMENT_INDEX[f"{side}_forearm"]]
+        torch.testing.assert_close(fore_pose[:3, :3] @ m.joints[wr] + fore_pose[:3, 3], j[wr],
+                                   atol=1e-12, rtol=0)
+        for a, b in ((sh, el), (el, wr)):  # segment lengths kept
+            assert float((j[b] - j[a]).norm()) == pytest.approx(
+                float((m.joints[b] - m.joints[a]).norm()), abs=1e-12)
+        # The upper-arm rotation is the minimal one: its axis is perpendicular to both the rest
+        # arm and the vertical, and its angle is the angle between them.
+        rest = m.joints[el] - m.joints[sh]
+        rotvec = roma.rotmat_to_rotvec(T[names.SEGMENT_INDEX[f"{side}_upper_arm"], :3, :3])
+        assert abs(float(rotvec @ rest)) < 1e-9 and abs(float(rotvec[2])) < 1e-9
+        angle = torch.arccos(-rest[2] / rest.norm())
+        assert float(rotvec.norm()) == pytest.approx(float(angle), abs=1e-9)
+        assert float(angle) > np.radians(30)  # the A-pose arm really moved
+        arm_segments += [names.SEGMENT_INDEX[f"{side}_{s}"] for s in ("upper_arm", "forearm", "hand")]
+    eye = torch.eye(4, dtype=torch.float64)
+    for s in set(range(names.NUM_SEGMENTS)) - set(arm_segments):
+        torch.testing.assert_close(T[s], eye)
+    # Skinned: each segment's rigid part (all weight on that segment) keeps its distances, and
+    # the vertices with no weight on the arms do not move.
+    v = m.pose_lbs(T)
+    w = m.skin_weights
+    for s in arm_segments:
+        idx = torch.nonzero(w[:, s] >= 1.0 - 1e-12).flatten()[:300]  # upper arm: 48 vertices
+        assert len(idx) > 20
+        exact = dict(compute_mode="donot_use_mm_for_euclid_dist")
+        torch.testing.assert_close(torch.cdist(v[idx], v[idx], **exact),
+                                   torch.cdist(m.vertices[idx], m.vertices[idx], **exact),
+                                   atol=1e-9, rtol=0)
+    still = w[:, arm_segments].sum(1) == 0
+    torch.testing.assert_close(v[still], m.vertices[still], atol=1e-12, rtol=0)
+    assert (v - m.vertices).norm(dim=-1).max() > 0.2
+
+
+def _box_arms(stretch=1.0, abduct_deg=0.0):
+    """Two box arms hanging from shoulders at y = ±0.19 m, each with an inner box (so the
+    outermost hit is not the first), optionally stretched along z and abducted in the coronal
+    plane about the shoulder. Returns vertices (V, 3), faces (F, 3), joints (J, 3), weights (V, S)."""
+    parts, weights = [], []
+    joints = np.zeros((names.NUM_JOINTS, 3))
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        seg = names.SEGMENT_INDEX[f"{side}_upper_arm"]
+        for lo, hi in (((-0.04, 0.15, 0.90), (0.04, 0.23, 1.50)),
+                       ((-0.02, 0.17, 1.00), (0.02, 0.21, 1.47))):
+            lo, hi = np.array(lo), np.array(hi)
+            box = trimesh.creation.box(extents=hi - lo)
+            box.apply_translation((lo + hi) / 2)
+            box.vertices[:, 1] *= sign
+            box.vertices[:, 2] *= stretch
+            parts.append(box)
+            w = np.zeros((len(box.vertices), names.NUM_SEGMENTS))
+            w[:, seg] = 1.0
+            weights.append(w)
+        for n, z in (("shoulder", 1.45), ("elbow", 1.15), ("wrist", 0.90)):
+            joints[names.JOINT_INDEX[f"{side}_{n}"]] = (0.0, sign * 0.19, z * stretch)
+    mesh = trimesh.util.concatenate(parts)
+    v, f, w = np.array(mesh.vertices), np.array(mesh.faces), np.concatenate(weights)
+    if abduct_deg:
+        for side, sign in (("left", 1.0), ("right", -1.0)):
+            seg = names.SEGMENT_INDEX[f"{side}_upper_arm"]
+            sh = joints[names.JOINT_INDEX[f"{side}_shoulder"]].copy()
+            R = roma.rotvec_to_rotmat(torch.tensor([sign * np.radians(abduct_deg), 0.0, 0.0],
+                                                   dtype=torch.float64)).numpy()
+            on = w[:, seg] == 1
+            v[on] = (v[on] - sh) @ R.T + sh
+            for n in ("elbow", "wrist"):
+                k = names.JOINT_INDEX[f"{side}_{n}"]
+                joints[k] = R @ (joints[k] - sh) + sh
+    return v, f, joints, w
+
+
+def test_ansur_landmark_rule_on_box_arms():
+    """Analytic: on a vertical box arm (top z = 1.50, lateral face y = ±0.23, shoulder at
+    z = 1.45, elbow at z = 1.15) the acromion is (0, ±0.20, 1.50), the radiale (0, ±0.23, 1.14),
+    and acromion–radiale 0.36 m; the landmarks, carried as face points to a copy stretched by k
+    along z, give 0.36 k, also when that copy is abducted by 40° (the posing brings it down)."""
+    from torchmocap.body import build
+
+    v, f, j, w = _box_arms()
+    marks = build.ansur_landmarks(v, j, f)
+    assert set(marks) == set(build.ANSUR_LANDMARKS)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        for n, expected in (("acromion", (0.0, sign * 0.20, 1.50)), ("radiale", (0.0, sign * 0.23, 1.14))):
+            face, bary = marks[f"{side}_{n}"]
+            assert bary.min() >= 0 and bary.sum() == pytest.approx(1.0)
+            np.testing.assert_allclose(bary @ v[f[face]], expected, atol=1e-12)
+    k = 1.1
+    models = [_box_arms(), _box_arms(stretch=k), _box_arms(stretch=k, abduct_deg=40.0)]
+    V = np.stack([m[0] for m in models])
+    J = np.stack([m[2] for m in models])
+    for side in ("left", "right"):
+        length = build.ansur_arm_length(V, J, f, w, reference=0, side=side)
+        np.testing.assert_allclose(length, [0.36, 0.36 * k, 0.36 * k], atol=1e-9)
+    # Picked on the abducted copy instead, the rule sees the same posed geometry (re-picked on the
+    # stretched arm: acromion at 1.5 k, radiale 1 cm below the elbow at 1.15 k).
+    length = build.ansur_arm_length(V, J, f, w, reference=2)
+    np.testing.assert_allclose(length[1:], 1.5 * k - (1.15 * k - 0.01), atol=1e-9)
+    with pytest.raises(ValueError, match="misses"):
+        build.ray_outermost_hit(v, f, np.array([5.0, 0, 0]), np.array([0, 0, 1.0]))
+    with pytest.raises(ValueError, match="side"):
+        build.ansur_arm_length(V, J, f, w, reference=0, side="up")
 
 
 def test_fig2_trend_function_against_numpy(ansur):

@@ -45,8 +45,10 @@ class Repository:
         rest_frames: (M, S, 4, 4) rest anatomical frames.
         stature: (M,) metres. volume: (M,) cubic metres.
         phenotype: (M, P) anny phenotype values, named by ``phenotype_names``.
-        landmarks: surface landmark name -> vertex index (ANSUR-like ``left_acromion``,
-            ``left_radiale``, ..., see :func:`torchmocap.body.build.surface_landmarks`).
+        landmarks: surface landmark name -> vertex index of the A-pose rest mesh
+            (``left_acromion``, ``left_radiale``, ..., see
+            :func:`torchmocap.body.build.surface_landmarks`); the A-pose measure of
+            :meth:`landmark_distance`. Figure 2 uses :meth:`acromion_radiale` instead.
         source: provenance string.
     """
 
@@ -149,11 +151,14 @@ class Repository:
         ia, ib = names.JOINT_INDEX[a], names.JOINT_INDEX[b]
         return np.linalg.norm(self.joints[:, ia] - self.joints[:, ib], axis=-1)
 
-
     def landmark_distance(
         self, a: str, b: str, along: Optional[tuple[str, str]] = None
     ) -> np.ndarray:
-        """(M,) distance between two surface landmarks of every model.
+        """(M,) distance between two surface landmarks of every model, on the A-pose rest mesh.
+
+        With ``("left_acromion", "left_radiale", along=("left_shoulder", "left_elbow"))`` this is
+        the earlier, A-pose Figure 2 measure (arm abducted ~42°, elbow flexed), kept for
+        comparison; ANSUR II measures with the arms hanging, see :meth:`acromion_radiale`.
 
         Args:
             a, b: landmark names (see ``landmarks``).
@@ -170,6 +175,27 @@ class Repository:
                 - self.joints[:, names.JOINT_INDEX[along[0]]]).astype(np.float64)
         axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
         return np.abs((d * axis).sum(-1))
+
+    def acromion_radiale(self, side: str = "left") -> np.ndarray:
+        """(M,) acromion–radiale length in ANSUR II's posture, metres: the Figure 2 measure.
+
+        Arms hanging with the elbows straight (posed with the repository's own skin weights),
+        acromion and radiale picked once by an anatomical rule on the builder's reference man
+        and carried to every model as face points of the shared topology, measured along the
+        posed (vertical) shoulder->elbow axis; see
+        :func:`torchmocap.body.build.ansur_arm_length` (numpy/torch only, no anny).
+        The older A-pose measure is ``landmark_distance("left_acromion", "left_radiale",
+        along=("left_shoulder", "left_elbow"))``.
+
+        Args:
+            side: ``"left"`` or ``"right"``.
+        """
+        from torchmocap.body.build import ansur_arm_length, reference_model_index
+
+        w = self.skin_weights.astype(np.float64)
+        return ansur_arm_length(self.vertices_q.astype(np.float64) * self.vertex_quantum,
+                                self.joints, self.faces, w / w.sum(1, keepdims=True),
+                                reference_model_index(self.phenotype), side)
 
 
 def load_repository(path: Optional[str | Path] = None) -> Repository:
