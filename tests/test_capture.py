@@ -499,3 +499,15 @@ def test_image_numbering_offset_between_cameras_warns(tmp_path):
     assert any("first image numbers differ" in w and "'cam02': 1" in w for w in cap.warnings)
     out = cap.read_frames([0])
     assert torch.equal(out[0, 0], out[0, 1])  # matched by position
+
+
+def test_rig_setter_takes_refined_cameras_and_refuses_others(tmp_path):
+    image_capture(tmp_path, names=("cam01", "cam02"))
+    cap = Capture.open(tmp_path)
+    turned = cap.rig.rotated(torch.full((2, 3), 0.01, dtype=cap.rig.dtype))
+    cap.rig = turned
+    assert torch.equal(cap.rig.R, turned.R)
+    with pytest.raises(CaptureError, match=r"cameras \['cam02', 'cam01'\]"):
+        cap.rig = turned.select([1, 0])
+    with pytest.raises(CaptureError, match="image sizes"):
+        cap.rig = turned.with_sizes(torch.tensor([[32, 24], [32, 24]]))

@@ -36,6 +36,29 @@ def _pad_dist(dist: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.pad(dist, (0, n - k))
 
 
+def triangulate_rays(origins: torch.Tensor, dirs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted least-squares intersection of one ray per camera for each of N points.
+
+    Minimises ``sum_c w[c, n] * dist(X_n, ray_cn)^2`` in closed form (a 3x3 solve per point).
+
+    Args:
+        origins: (C, 3) ray origins (the camera centres).
+        dirs: (C, N, 3) unit ray directions.
+        weights: (C, N) non-negative weights (0: that camera does not see the point).
+
+    Returns:
+        (N, 3) points. A point with fewer than two non-parallel weighted rays is ill-posed: the
+        tiny ridge term keeps the solve finite, but the result is meaningless; callers check the
+        number of views.
+    """
+    eye = torch.eye(3, dtype=dirs.dtype, device=dirs.device)
+    P = eye - dirs[..., :, None] * dirs[..., None, :]  # (C, N, 3, 3)
+    A = (weights[..., None, None] * P).sum(0)
+    b = (weights[..., None, None] * P @ origins[:, None, :, None]).sum(0)[..., 0]
+    A = A + 1e-9 * eye
+    return torch.linalg.solve(A, b)
+
+
 @dataclass
 class CameraRig:
     """C calibrated cameras held as batched tensors.
@@ -139,6 +162,24 @@ class CameraRig:
             return self.names.index(name)
         except ValueError:
             raise CalibrationError(f"no camera named {name!r}; the rig has {self.names}") from None
+
+    def rotated(self, rotvec: torch.Tensor) -> "CameraRig":
+        """A copy whose cameras are turned about their own centres.
+
+        Camera ``c``'s new world-to-camera rotation is ``exp(rotvec[c]) @ R[c]`` (the turn is
+        expressed in the camera's own frame) and its centre stays where it was; the
+        intrinsics, distortion and sizes are unchanged. A small turn about the camera's y axis
+        by ``a`` moves the image right by about ``f * a`` pixels, about its x axis by ``b`` up
+        by about ``f * b``.
+
+        Args:
+            rotvec: (C, 3) axis-angle turns, radians.
+        """
+        check_shape(rotvec, [str(len(self)), "3"], "rotvec")
+        dR = axis_angle_to_rotation_matrix(rotvec.to(self.R))
+        R = dR @ self.R
+        t = -(R @ self.centers.unsqueeze(-1)).squeeze(-1)
+        return CameraRig(list(self.names), self.K, R, t, self.dist, self.sizes, dict(self.meta))
 
     def select(self, names: Iterable[str] | Iterable[int]) -> "CameraRig":
         """A rig holding only the given cameras (by name or index), in the order given."""

@@ -486,6 +486,17 @@ class Capture:
         """The calibrated cameras, in the order of :attr:`cameras`, sized to the media."""
         return self._rig
 
+    @rig.setter
+    def rig(self, rig: CameraRig) -> None:
+        """Replace the cameras (e.g. by refined ones): same names, order and image sizes."""
+        if list(rig.names) != list(self._rig.names):
+            raise CaptureError(f"{self.folder}: the new rig's cameras {list(rig.names)} are not the "
+                               f"capture's {list(self._rig.names)}")
+        if not torch.equal(rig.sizes.cpu(), self._rig.sizes.cpu()):
+            raise CaptureError(f"{self.folder}: the new rig's image sizes {rig.sizes.tolist()} are not "
+                               f"the media's {self._rig.sizes.tolist()}")
+        self._rig = rig
+
     @property
     def cameras(self) -> list[str]:
         """The C camera names."""

@@ -30,7 +30,7 @@ import roma
 import torch
 
 from . import names
-from .cameras import CameraRig
+from .cameras import CameraRig, triangulate_rays
 from .errors import TorchmocapError, check_shape
 
 #: BlazePose landmark indices used here.
@@ -59,7 +59,7 @@ def detect_landmarks(frames: torch.Tensor, sizes: torch.Tensor, model_complexity
     from .silhouettes import _import_mediapipe, landmark_pixels
 
     check_shape(frames, ["C", "3", "H", "W"], "frames")
-    mp_pose = _import_mediapipe()
+    mp_pose = _import_mediapipe("landmark detection")
     C = frames.shape[0]
     px = np.zeros((C, 33, 2))
     vis = np.zeros((C, 33))
@@ -72,16 +72,6 @@ def detect_landmarks(frames: torch.Tensor, sizes: torch.Tensor, model_complexity
                 continue
             px[c], vis[c] = landmark_pixels(res.pose_landmarks, w, h)
     return torch.from_numpy(px), torch.from_numpy(vis)
-
-
-def _triangulate(origins, dirs, weights):
-    """Least-squares ray intersection. origins (C, 3), dirs (C, N, 3), weights (C, N) -> (N, 3)."""
-    eye = torch.eye(3, dtype=dirs.dtype, device=dirs.device)
-    P = eye - dirs[..., :, None] * dirs[..., None, :]  # (C, N, 3, 3)
-    A = (weights[..., None, None] * P).sum(0)
-    b = (weights[..., None, None] * P @ origins[:, None, :, None]).sum(0)[..., 0]
-    A = A + 1e-9 * eye
-    return torch.linalg.solve(A, b)
 
 
 def triangulate_landmarks(pixels: torch.Tensor, visibility: torch.Tensor, rig: CameraRig,
@@ -117,7 +107,7 @@ def triangulate_landmarks(pixels: torch.Tensor, visibility: torch.Tensor, rig: C
         vs = torch.stack([visibility[c, _SWAP] if sw[c] else visibility[c] for c in range(C)])
         w = torch.where(vs >= min_visibility, vs, torch.zeros_like(vs))
         _, d = rig.pixel_to_ray(px)
-        X = _triangulate(origins, d, w)
+        X = triangulate_rays(origins, d, w)
         uv, _ = rig.project(X)
         e2 = ((uv - px) ** 2).sum(-1)
         err = float((w * e2).sum() / w.sum().clamp(min=1e-9))
