@@ -8,6 +8,11 @@ threads: 1
 start: 0
 stop: null
 seed: 0
+calibration:
+  refine: none
+  refine_frames: 20
+  refine_prior: 3.0
+  refine_warn_deg: 1.0
 silhouettes:
   method: auto
   params: {}

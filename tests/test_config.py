@@ -90,6 +90,9 @@ def test_bad_types_name_the_key_and_value(override, key):
     ("hull.voxel_size=-0.01", "hull.voxel_size"),
     ("batch_size=0", "batch_size"),
     ("hull.bounds=[0,0,0,1]", "hull.bounds"),
+    ("calibration.refine=markers", "calibration.refine"),
+    ("calibration.refine_frames=0", "calibration.refine_frames"),
+    ("calibration.refine_prior=0", "calibration.refine_prior"),
 ])
 def test_choices_and_ranges_are_validated(override, key):
     with pytest.raises(ConfigError) as e:
@@ -98,7 +101,7 @@ def test_choices_and_ranges_are_validated(override, key):
 
 
 @pytest.mark.parametrize("override", ["dtype=float64", "device=cuda:1", "silhouettes.method=mediapipe",
-                                      "icp.backend=voxel", "icp.init=hypotheses"])
+                                      "icp.backend=voxel", "icp.init=hypotheses", "calibration.refine=landmarks"])
 def test_valid_choices_pass(override):
     # device=cuda:1 is a valid *config*; the Pipeline checks that CUDA exists
     key, value = override.split("=")

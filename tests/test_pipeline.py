@@ -341,3 +341,13 @@ def test_hull_warnings_name_the_capture_frames(capture):
         hulls = Pipeline(cfg, progress=False).hulls(Pipeline(cfg, progress=False).open_capture(capture))
     touched = [int(_re.match(r"frame (\d+):", w).group(1)) for w in hulls.warnings if "touches" in w]
     assert sorted(touched) == [2, 3, 4, 5], hulls.warnings
+
+
+def test_calibration_refinement_without_mediapipe_is_one_line(capture, tmp_path, capsys, monkeypatch):
+    """calibration.refine=landmarks needs the mediapipe extra: without it the run stops with the
+    pip command, before anything is written."""
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # makes `import mediapipe` fail
+    line = _fails_with(capsys, ["run", "--capture", capture, "--out", tmp_path / "r", *FAST,
+                                "calibration.refine=landmarks"], "mediapipe", "pip install")
+    assert "calibration" in line or "mediapipe" in line
+    assert not (tmp_path / "r" / "report.json").exists()

@@ -35,6 +35,22 @@ class SilhouetteConfig:
 
 
 @dataclass
+class CalibrationConfig:
+    refine: str = "none"
+    """none | landmarks. landmarks: before carving, turn each camera about its centre so that
+    MediaPipe's body landmarks of ``refine_frames`` frames reproject consistently
+    (:func:`torchmocap.calibration.refine.refine_rotations`; needs the mediapipe extra). The
+    turns and the reprojection offsets before and after go to report.json, the refined
+    cameras to calibration_refined.toml."""
+    refine_frames: int = 20
+    """Evenly spaced frames whose landmarks drive the refinement."""
+    refine_prior: float = 3.0
+    """Cost of a 1-degree turn in squared pixels of mean reprojection error."""
+    refine_warn_deg: float = 1.0
+    """Warn when a camera turns by more than this (a calibration that far off should be redone)."""
+
+
+@dataclass
 class HullConfig:
     voxel_size: float = 0.01
     """Finest voxel edge, metres."""
@@ -189,6 +205,7 @@ class RunConfig:
     stop: Optional[int] = None
     """One past the last frame (None: all)."""
     seed: int = 0
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     silhouettes: SilhouetteConfig = field(default_factory=SilhouetteConfig)
     hull: HullConfig = field(default_factory=HullConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
@@ -259,12 +276,17 @@ def validate(cfg: RunConfig) -> None:
         "silhouettes.method": (cfg.silhouettes.method, ("auto", "masks", "plate", "median", "mediapipe")),
         "icp.backend": (cfg.icp.backend, ("kdtree", "voxel", "brute")),
         "icp.init": (cfg.icp.init, ("centroid", "hypotheses", "landmarks")),
+        "calibration.refine": (cfg.calibration.refine, ("none", "landmarks")),
     }
     for key, (val, ok) in choices.items():
         if val not in ok:
             raise ConfigError(f"config key '{key}': {val!r} is not one of {list(ok)}")
     if cfg.hull.voxel_size <= 0:
         raise ConfigError(f"config key 'hull.voxel_size' must be positive, got {cfg.hull.voxel_size}")
+    if cfg.calibration.refine_frames < 1:
+        raise ConfigError(f"config key 'calibration.refine_frames' must be >= 1, got {cfg.calibration.refine_frames}")
+    if cfg.calibration.refine_prior <= 0:
+        raise ConfigError(f"config key 'calibration.refine_prior' must be positive, got {cfg.calibration.refine_prior}")
     if cfg.batch_size < 1:
         raise ConfigError(f"config key 'batch_size' must be >= 1, got {cfg.batch_size}")
     if cfg.hull.bounds is not None and len(cfg.hull.bounds) != 6:

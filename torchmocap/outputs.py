@@ -11,6 +11,7 @@ Layout (see ``docs/run_folder.md``)::
     report.md           the report with PNG plots (plots/)
     overlays/           the tracked model over camera frames
     config.yaml         the resolved configuration (reproduces the run)
+    calibration_refined.toml  the turned cameras, when ``calibration.refine`` is on
 """
 from __future__ import annotations
 
@@ -232,6 +233,17 @@ def write_report_md(out: Path, result) -> Path:
              f"- device: {rep['device']}", ""]
     rows = [{"camera": c, "mean IoU": v if v is not None else float("nan")} for c, v in rep["silhouette_iou_mean"].items()]
     lines += ["## Silhouette IoU (tracked model vs observed mask)", "", markdown_table(rows, floatfmt="{:.3f}"), ""]
+    cal = rep.get("calibration_refinement")
+    if cal:
+        crow = [{"camera": c, "turn (deg)": cal["rotation_deg"][c],
+                 "offset before (px)": float(np.hypot(*cal["offset_px_before"][c])),
+                 "offset after (px)": float(np.hypot(*cal["offset_px_after"][c])),
+                 "RMS before (px)": cal["rms_px_before"][c], "RMS after (px)": cal["rms_px_after"][c]}
+                for c in cal["rotation_deg"]]
+        lines += ["## Calibration refinement", "",
+                  f"Each camera turned about its centre so that {cal['points']} {cal['method']} points of "
+                  f"{len(cal['frames'])} frames reproject consistently (calibration_refined.toml); offset = "
+                  "the mean reprojection residual.", "", markdown_table(crow, floatfmt="{:.2f}"), ""]
     r = np.asarray(rep["residual_rms_m"], dtype=float)
     r = r[np.isfinite(r)]
     lines += ["## Fit", "", f"- residual RMS: mean {1000 * r.mean():.1f} mm, max {1000 * r.max():.1f} mm" if len(r) else "- no frame fitted",

@@ -228,6 +228,62 @@ class Pipeline:
             state.setdefault("landmarks", {})[int(i)] = (lm[0][b], lm[1][b])
         return clean_masks(masks, state["params"])
 
+    # ------------------------------------------------------------------ calibration
+    def refine_calibration(self, capture, indices: np.ndarray) -> dict[str, Any] | None:
+        """``calibration.refine=landmarks``: turn each camera about its centre so that MediaPipe's
+        body landmarks of ``calibration.refine_frames`` evenly spaced frames reproject
+        consistently, and install the refined rig on ``capture``.
+
+        Returns:
+            the report entry (per camera: the turn in degrees, the mean reprojection offset and
+            RMS in pixels before and after), or None when ``calibration.refine`` is ``none``.
+        """
+        from .calibration.refine import landmark_correspondences, refine_rotations
+        from .init_pose import detect_landmarks
+
+        c = self.config.calibration
+        if c.refine == "none":
+            return None
+        from .silhouettes import _import_mediapipe
+
+        _import_mediapipe("calibration.refine=landmarks")  # the extra is checked before any work
+        n = min(len(indices), c.refine_frames)
+        pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
+        rig = capture.rig
+        pixels, vis = [], []
+        bar = self._bar(len(pick), "calibration landmarks")
+        for i in pick:
+            p, v = detect_landmarks(capture.read_frames([i])[0], rig.sizes,
+                                    self.config.silhouettes.mediapipe_complexity)
+            pixels.append(p)
+            vis.append(v)
+            bar.update(1)
+        bar.close()
+        P, W, used = landmark_correspondences(torch.stack(pixels), torch.stack(vis), rig)
+        if len(used) == 0:
+            raise TorchmocapError(f"calibration.refine=landmarks: no two cameras found the person in "
+                                  f"any of frames {pick}")
+        ref = refine_rotations(P, W, rig, prior=c.refine_prior)
+        capture.rig = ref.rig
+        cams = list(rig.names)
+        per = lambda x, nd=2: {cam: [round(float(a), nd) for a in x[k]] for k, cam in enumerate(cams)}  # noqa: E731
+        info = {
+            "method": "landmarks",
+            "frames": [pick[u] for u in used],
+            "points": ref.num_points,
+            "rotation_deg": {cam: round(float(ref.degrees[k]), 4) for k, cam in enumerate(cams)},
+            "rotvec_deg": per(torch.rad2deg(ref.rotvec), 4),
+            "offset_px_before": per(ref.bias_before),
+            "offset_px_after": per(ref.bias_after),
+            "rms_px_before": {cam: round(float(ref.rms_before[k]), 2) for k, cam in enumerate(cams)},
+            "rms_px_after": {cam: round(float(ref.rms_after[k]), 2) for k, cam in enumerate(cams)},
+            "warnings": [f"calibration: camera {cam} was turned by {float(ref.degrees[k]):.2f} deg to fit the "
+                         f"landmarks (more than calibration.refine_warn_deg={c.refine_warn_deg}); check "
+                         "or redo its calibration" for k, cam in enumerate(cams)
+                         if float(ref.degrees[k]) > c.refine_warn_deg],
+        }
+        return info
+
     # ------------------------------------------------------------------ hull
     def grid(self, capture, state: dict[str, Any] | None = None, indices: np.ndarray | None = None):
         """The carving volume: ``hull.bounds`` if set, else found by a coarse first pass."""
@@ -588,6 +644,10 @@ class Pipeline:
         t_all = time.perf_counter()
         capture = self.open_capture(capture_dir)
         indices = self.frame_indices(capture)
+        t0 = time.perf_counter()
+        refinement = self.refine_calibration(capture, indices)
+        if refinement is not None:
+            self._tic("calibration", t0)
         hulls = self.hulls(capture, indices)
         t0 = time.perf_counter()
         model, selection = self.select_model(hulls)
@@ -610,7 +670,8 @@ class Pipeline:
         for j in angles:
             angles[j] = angles[j].copy()
             angles[j][~valid] = np.nan
-        warnings = list(capture.warnings) + hulls.warnings + list(res.warnings)
+        warnings = (list(capture.warnings) + (refinement["warnings"] if refinement else []) + hulls.warnings
+                    + list(res.warnings))
         self.timings["total"] = time.perf_counter() - t_all
         report = {
             "capture": str(capture_dir),
@@ -622,6 +683,7 @@ class Pipeline:
             "grid": {"bounds_min": list(self.last_grid.bounds_min), "bounds_max": list(self.last_grid.bounds_max),
                      "voxel_size": self.last_grid.voxel_size, "shape": list(self.last_grid.shape)},
             "model": selection,
+            "calibration_refinement": refinement,
             "valid": valid.tolist(),
             "residual_rms_m": res.rms.cpu().numpy().tolist(),
             "icp_iterations": res.iterations.cpu().numpy().tolist(),
@@ -640,6 +702,10 @@ class Pipeline:
         if out_path is not None:
             write_run_folder(out_path, result, self.config, capture=capture, model=model, truth=truth,
                              pipeline=self)
+            if refinement is not None:
+                from .calibration import write_calibration
+
+                write_calibration(capture.rig.to("cpu", torch.float64), out_path / "calibration_refined.toml")
         capture.close()
         return result
 

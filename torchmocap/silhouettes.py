@@ -649,13 +649,13 @@ def median_background(
 # learned segmenter (optional extra)
 # --------------------------------------------------------------------------------------------
 
-def _import_mediapipe():
+def _import_mediapipe(who: str = "MediaPipeSegmenter"):
     try:
         import mediapipe  # noqa: F401
         from mediapipe.python.solutions import pose as mp_pose
     except ImportError as exc:  # mediapipe missing, or a broken cv2/protobuf beside it
         raise MissingExtraError(
-            f"MediaPipeSegmenter needs the optional extra mediapipe==0.10.14 ({exc}). Install it with: "
+            f"{who} needs the optional extra mediapipe==0.10.14 ({exc}). Install it with: "
             f"{MEDIAPIPE_INSTALL}"
         ) from exc
     return mp_pose
