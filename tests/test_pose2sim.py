@@ -160,11 +160,9 @@ def test_pose2sim_demo_tracks_every_frame_smoothly(p2s_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 9 open: measured IoU 0.766/0.809/0.773/0.802 on these 10 frames "
-                   "(0.744/0.784/0.765/0.790 on all 100), against the 0.80 bar; the hull itself reprojects "
-                   "at 0.85/0.90/0.87/0.91 (docs/pose2sim_demo.md)")
 def test_pose2sim_demo_silhouette_iou(p2s_run):
-    """Each camera's mean silhouette IoU >= 0.80 (issue 9's bar)."""
+    """Each camera's mean silhouette IoU >= 0.80 (issue 9's bar; measured 0.830/0.855/0.871/0.844
+    on these 10 frames, 0.810/0.812/0.814/0.804 on all 100 at 1.5 cm)."""
     iou = p2s_run.report["silhouette_iou_mean"]
     assert set(iou) == {"cam01", "cam02", "cam03", "cam04"}
     low = {c: round(v, 3) for c, v in iou.items() if not v >= 0.80}
@@ -209,3 +207,21 @@ def test_sequence_from_landmarks_fills_a_lost_frame_and_weights_joints():
     assert (w[3] == 0).all() and (w[[0, 1, 2, 4, 5, 6]][:, J["left_knee"]] == 1).all()
     assert (w[:, J["neck"]] == 0).all() and (w[:, J["lumbar"]] == 0).all()
     assert poses.shape == (T, names.NUM_SEGMENTS, 4, 4)
+
+
+@pytest.mark.slow
+def test_pose2sim_demo_calibration_refinement(p2s_run):
+    """The QCA calibration is about 11 px off in cam01 and cam03 for this footage (MediaPipe's
+    limb landmarks, mean offset per camera); turning the cameras by under a degree takes every
+    camera's mean offset below 1 px, and the refined cameras are written to the run folder."""
+    from torchmocap.calibration import read_calibration
+
+    ref = p2s_run.report["calibration_refinement"]
+    before = {c: math.hypot(*v) for c, v in ref["offset_px_before"].items()}
+    after = {c: math.hypot(*v) for c, v in ref["offset_px_after"].items()}
+    assert before["cam01"] > 5 and before["cam03"] > 5, before
+    assert max(after.values()) < 1.0, after
+    assert all(ref["rms_px_after"][c] < ref["rms_px_before"][c] for c in after)
+    assert 0 < max(ref["rotation_deg"].values()) < 1.0
+    rig = read_calibration(p2s_run.out / "calibration_refined.toml")
+    assert rig.names == ["cam01", "cam02", "cam03", "cam04"]
