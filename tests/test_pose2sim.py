@@ -225,3 +225,41 @@ def test_pose2sim_demo_calibration_refinement(p2s_run):
     assert 0 < max(ref["rotation_deg"].values()) < 1.0
     rig = read_calibration(p2s_run.out / "calibration_refined.toml")
     assert rig.names == ["cam01", "cam02", "cam03", "cam04"]
+
+
+@pytest.mark.slow
+def test_pose2sim_demo_joints_agree_with_the_2d_landmarks(p2s_run):
+    """The tracked joint centres, projected, lie within a few centimetres' worth of pixels of
+    MediaPipe's landmarks in every camera (measured 15-17 px on all 100 frames; a lost or swapped
+    limb gives 100 px and more)."""
+    rp = p2s_run.report["joint_reprojection_px_mean"]
+    assert set(rp) == {"cam01", "cam02", "cam03", "cam04"}
+    assert all(0 < v < 40 for v in rp.values()), rp
+    per_joint = p2s_run.report["joint_reprojection_px_per_joint"]
+    assert len(per_joint) == 12 and max(per_joint.values()) < 60, per_joint
+
+
+def test_joint_reprojection_against_projected_landmarks():
+    """Landmarks that are the joints' own projections give 0 px; a view with left/right swapped
+    is matched with the swap; a 10 px offset in one view gives 10 px there; invisible is NaN."""
+    rig = ring_rig(4, radius=3.0, height=1.5, size=(640, 480), fov_deg=60.0)
+    g = torch.Generator().manual_seed(3)
+    T = 3
+    joints = torch.randn(T, names.NUM_JOINTS, 3, generator=g, dtype=F64) * 0.3 + torch.tensor([0, 0, 1.0], dtype=F64)
+    px = torch.zeros(T, 4, 33, 2, dtype=F64)
+    vis = torch.zeros(T, 4, 33, dtype=F64)
+    for j in IP.LANDMARK_JOINTS:
+        uv, _ = rig.project(joints[:, names.JOINT_INDEX[j]])  # (C, T, 2)
+        px[:, :, IP.LM[j]] = uv.permute(1, 0, 2)
+        vis[:, :, IP.LM[j]] = 1.0
+    px[1, 2] = px[1, 2, torch.as_tensor(IP._SWAP)]  # frame 1, camera 2: sides swapped
+    px[2, 0, :, 0] += 10.0  # frame 2, camera 0: 10 px to the right
+    vis[0, 3, IP.LM["left_knee"]] = 0.2  # not visible enough
+    d = IP.joint_reprojection(joints, px, vis, rig)
+    assert d.shape == (T, 4, len(IP.LANDMARK_JOINTS)) == (T, 4, 12)
+    k = IP.LANDMARK_JOINTS.index("left_knee")
+    assert torch.isnan(d[0, 3, k]) and int(torch.isnan(d).sum()) == 1
+    torch.testing.assert_close(d[2, 0], torch.full((12,), 10.0, dtype=F64), atol=1e-9, rtol=0)
+    rest = d.clone()
+    rest[2, 0] = 0
+    assert float(torch.nan_to_num(rest).abs().max()) < 1e-9

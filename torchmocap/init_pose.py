@@ -125,6 +125,55 @@ def triangulate_landmarks(pixels: torch.Tensor, visibility: torch.Tensor, rig: C
     return X, rms, sw
 
 
+#: The joints that a BlazePose landmark marks (shoulders, elbows, wrists, hips, knees, ankles).
+LANDMARK_JOINTS: tuple[str, ...] = tuple(j for j in names.JOINTS if j in LM)
+
+
+def joint_reprojection(joints: torch.Tensor, pixels: torch.Tensor, visibility: torch.Tensor, rig: CameraRig,
+                       min_visibility: float = 0.5) -> torch.Tensor:
+    """Distance in each image between the tracked joint centres, projected, and the 2D landmarks.
+
+    A quality measure without ground truth: for each frame, camera and joint of
+    :data:`LANDMARK_JOINTS`, the pixel distance between the projected joint centre and the
+    detected landmark. Each view's left/right labelling is the one that fits the projected
+    joints better (BlazePose swaps the sides on some back views). The landmarks are not joint
+    centres (BlazePose's hip is placed higher and more lateral than the hip joint centre, for
+    one), so this is a consistency check between two estimates, not an error.
+
+    Args:
+        joints: (T, J, 3) world joint centres (NaN rows for frames not tracked).
+        pixels: (T, C, 33, 2) BlazePose pixels.
+        visibility: (T, C, 33) in [0, 1].
+        rig: the C cameras.
+        min_visibility: landmarks below this visibility are not compared.
+
+    Returns:
+        (T, C, L) pixel distances, L = len(:data:`LANDMARK_JOINTS`); NaN where the landmark is not
+        visible, the frame has no joints or the joint is behind the camera.
+    """
+    T, C = pixels.shape[:2]
+    check_shape(joints, [str(T), str(names.NUM_JOINTS), "3"], "joints")
+    check_shape(pixels, [str(T), str(len(rig)), "33", "2"], "pixels")
+    rig64 = rig.to("cpu", torch.float64)
+    jidx = [names.JOINT_INDEX[j] for j in LANDMARK_JOINTS]
+    lidx = torch.tensor([LM[j] for j in LANDMARK_JOINTS])
+    swap = torch.as_tensor(_SWAP)
+    uv, depth = rig64.project(joints.detach().to("cpu", torch.float64)[:, jidx].reshape(-1, 3))  # (C, T*L, 2)
+    L = len(jidx)
+    uv = uv.reshape(C, T, L, 2).permute(1, 0, 2, 3)  # (T, C, L, 2)
+    depth = depth.reshape(C, T, L).permute(1, 0, 2)
+    px = pixels.detach().to("cpu", torch.float64)
+    vis = visibility.detach().to("cpu", torch.float64)
+    out = []
+    for idx in (lidx, swap[lidx]):
+        d = (px[:, :, idx] - uv).norm(dim=-1)
+        ok = (vis[:, :, idx] >= min_visibility) & (depth > 0) & torch.isfinite(d)
+        out.append(torch.where(ok, d, torch.full_like(d, float("nan"))))
+    straight, swapped = out
+    use_swap = torch.nanmean(swapped, dim=-1) < torch.nanmean(straight, dim=-1)  # (T, C); NaN compares False
+    return torch.where(use_swap[..., None], swapped, straight)
+
+
 def joints_from_landmarks(points: torch.Tensor, rest_joints: torch.Tensor) -> torch.Tensor:
     """The 14 joints of :data:`torchmocap.names.JOINTS` from 3D BlazePose landmarks.
 

@@ -233,6 +233,17 @@ def write_report_md(out: Path, result) -> Path:
              f"- device: {rep['device']}", ""]
     rows = [{"camera": c, "mean IoU": v if v is not None else float("nan")} for c, v in rep["silhouette_iou_mean"].items()]
     lines += ["## Silhouette IoU (tracked model vs observed mask)", "", markdown_table(rows, floatfmt="{:.3f}"), ""]
+    if rep.get("joint_reprojection_px"):
+        rp = {c: np.asarray(v, dtype=float) for c, v in rep["joint_reprojection_px"].items()}
+        plot_series(pdir / "joint_reprojection.png", t, rp, "px",
+                    "tracked joint centres vs 2D landmarks (mean over joints) per camera", valid)
+        rrow = [{"camera": c, "mean distance (px)": v} for c, v in rep["joint_reprojection_px_mean"].items()]
+        jrow = [{"joint": j, "mean distance (px)": v} for j, v in rep["joint_reprojection_px_per_joint"].items()]
+        lines += ["## Joint centres against the 2D landmarks", "",
+                  "The tracked joint centres, projected, against the segmenter's 2D landmarks of the same "
+                  "joints. The landmarks are not joint centres (the hips least of all), so this checks "
+                  "consistency, not accuracy.", "", markdown_table(rrow, floatfmt="{:.1f}"), "",
+                  markdown_table(jrow, floatfmt="{:.1f}"), "", "![joint reprojection](plots/joint_reprojection.png)", ""]
     cal = rep.get("calibration_refinement")
     if cal:
         crow = [{"camera": c, "turn (deg)": cal["rotation_deg"][c],
@@ -278,6 +289,13 @@ def print_summary(result) -> None:
         print(f"  residual RMS   : {1000 * r.mean():.1f} mm (mean)")
     ious = ", ".join(f"{c} {v:.3f}" for c, v in rep["silhouette_iou_mean"].items() if v is not None)
     print(f"  silhouette IoU : {ious}")
+    if rep.get("joint_reprojection_px_mean"):
+        rp = ", ".join(f"{c} {v:.1f}" for c, v in rep["joint_reprojection_px_mean"].items() if v == v)
+        print(f"  joints vs 2D landmarks (px): {rp}")
+    cal = rep.get("calibration_refinement")
+    if cal:
+        turns = ", ".join(f"{c} {v:.2f}" for c, v in cal["rotation_deg"].items())
+        print(f"  cameras turned (deg): {turns}")
     ev = rep.get("evaluation")
     if ev:
         print(f"  joint error    : {ev['mean_joint_error_mm']:.1f} mm mean over joints and frames")

@@ -627,6 +627,35 @@ class Pipeline:
                 out[f, c] = float(mask_iou(m[None], obs[None])[0])
         return out
 
+    def joint_reprojection(self, joints: np.ndarray, hulls: HullSequence, capture) -> dict[str, Any]:
+        """report.json entries comparing the tracked joints, projected, with the segmenter's 2D
+        landmarks (:func:`~torchmocap.init_pose.joint_reprojection`); empty without landmarks.
+
+        ``joint_reprojection_px``: camera -> per-frame mean over the landmark joints (pixels);
+        ``joint_reprojection_px_mean``: camera -> mean over frames; ``joint_reprojection_px_per_joint``:
+        joint -> mean over frames and cameras.
+        """
+        from .init_pose import LANDMARK_JOINTS, joint_reprojection
+
+        if hulls.landmarks is None:
+            return {}
+        d = joint_reprojection(torch.as_tensor(joints), hulls.landmarks[0], hulls.landmarks[1],
+                               capture.rig).numpy()  # (T, C, L)
+
+        import warnings as _w
+
+        with _w.catch_warnings():
+            _w.simplefilter("ignore", RuntimeWarning)  # all-NaN slices (frames not tracked) stay NaN
+            per_frame = np.nanmean(d, axis=2)
+            per_cam = np.nanmean(d, axis=(0, 2))
+            per_joint = np.nanmean(d, axis=(0, 1))
+        cams = capture.cameras
+        return {
+            "joint_reprojection_px": {c: per_frame[:, k].tolist() for k, c in enumerate(cams)},
+            "joint_reprojection_px_mean": {c: float(per_cam[k]) for k, c in enumerate(cams)},
+            "joint_reprojection_px_per_joint": {j: float(per_joint[k]) for k, j in enumerate(LANDMARK_JOINTS)},
+        }
+
     # ------------------------------------------------------------------ the whole run
     def run(self, capture_dir: str | Path, out: str | Path | None = None, overwrite: bool = False,
             truth: str | Path | None = None) -> RunResult:
@@ -670,6 +699,7 @@ class Pipeline:
         for j in angles:
             angles[j] = angles[j].copy()
             angles[j][~valid] = np.nan
+        reproj = self.joint_reprojection(jc, hulls, capture)
         warnings = (list(capture.warnings) + (refinement["warnings"] if refinement else []) + hulls.warnings
                     + list(res.warnings))
         self.timings["total"] = time.perf_counter() - t_all
@@ -693,6 +723,7 @@ class Pipeline:
             "silhouette_iou": {c: iou[:, k].tolist() for k, c in enumerate(capture.cameras)},
             "silhouette_iou_mean": {c: float(np.nanmean(iou[:, k])) if np.isfinite(iou[:, k]).any() else None
                                     for k, c in enumerate(capture.cameras)},
+            **reproj,
             "warnings": warnings,
             "timings_s": dict(self.timings),
             "device": str(self.device),
