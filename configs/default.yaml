@@ -57,6 +57,7 @@ icp:
   landmark_weight: 20.0
   temporal_weight: 0.0
   knee_hinge_weight: 20.0
+  elbow_hinge_weight: 20.0
   landmark_restart: false
   landmark_smooth: 9
   landmark_max_error_px: 25.0

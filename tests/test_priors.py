@@ -67,3 +67,39 @@ def test_flexion_is_free_and_other_rotations_cost():
     # the axis after flexion about y stays y: a twist about the shank's z turns it by phi
     assert math.isclose(float(hinge_cost(twist, KNEES, AXES, w)), 4 * math.sin(phi / 2) ** 2, rel_tol=1e-12)
     assert math.isclose(float(hinge_angles(twist, KNEES, AXES)[0, 0]), phi, rel_tol=1e-9)
+
+
+def test_pipeline_hinges_for_knees_and_elbows():
+    """icp.knee_hinge_weight / icp.elbow_hinge_weight give thigh->shank and upper arm->forearm
+    pairs about the proximal segment's medio-lateral rest axis (its anatomical frame's Y); an
+    elbow flexed about that axis costs nothing, a forearm turned about its long axis costs."""
+    from torchmocap.body import load_repository
+    from torchmocap.config import load_config
+    from torchmocap.pipeline import Pipeline
+
+    model = load_repository().model(0).to(dtype=F64)
+    pairs, axes, w = Pipeline(load_config(None, ["icp.knee_hinge_weight=5", "icp.elbow_hinge_weight=7"]),
+                              progress=False).knee_hinges(model)
+    si = SEGMENT_INDEX
+    assert pairs.tolist() == [[si["left_thigh"], si["left_shank"]], [si["right_thigh"], si["right_shank"]],
+                              [si["left_upper_arm"], si["left_forearm"]], [si["right_upper_arm"], si["right_forearm"]]]
+    assert w.tolist() == [5.0, 5.0, 7.0, 7.0]
+    torch.testing.assert_close(axes, model.rest_frames[pairs[:, 0], :3, 1].to(axes))
+    only_elbows = Pipeline(load_config(None, ["icp.knee_hinge_weight=0"]), progress=False).knee_hinges(model)
+    assert only_elbows[0].tolist() == pairs[2:].tolist()
+    assert Pipeline(load_config(None, ["icp.knee_hinge_weight=0", "icp.elbow_hinge_weight=0"]),
+                    progress=False).knee_hinges(model) is None
+    # flex the left elbow by 60 deg about the hinge axis, about the elbow joint: free
+    T = torch.eye(4, dtype=F64).repeat(1, S, 1, 1)
+    up, fo = si["left_upper_arm"], si["left_forearm"]
+    a = axes[2].to(F64)
+    R = roma.rotvec_to_rotmat(math.radians(60) * a)
+    T[0, fo, :3, :3] = R
+    assert float(hinge_cost(T, pairs.cpu(), axes.to(F64), w.to(F64))) < 1e-20
+    # pronate it by 40 deg about the forearm's long axis (its frame's Z): 4 sin^2(20 deg) * 7
+    z = model.rest_frames[fo, :3, 2].to(F64)
+    T[0, fo, :3, :3] = R @ roma.rotvec_to_rotmat(math.radians(40) * z)
+    cost = float(hinge_cost(T, pairs.cpu(), axes.to(F64), w.to(F64)))
+    phi = float(hinge_angles(T, pairs.cpu(), axes.to(F64))[0, 2])
+    assert math.isclose(cost, 7 * 4 * math.sin(phi / 2) ** 2, rel_tol=1e-6), (cost, phi)
+    assert phi > math.radians(30)  # a twist about an axis not quite perpendicular to a

@@ -144,6 +144,12 @@ class ICPConfig:
     the knee's flexion axis (the thigh's medio-lateral axis) alike, which leaves flexion free and
     holds the shank's ab/adduction and twist against the thigh that the surface leaves loose
     (in units of one point pair per squared unit-vector difference; 0: off)."""
+    elbow_hinge_weight: float = 20.0
+    """The same soft hinge at each elbow: upper arm and forearm turn the elbow's flexion axis (the
+    upper arm's medio-lateral axis) alike. It also holds the forearm's twist (pronation and
+    supination are then not tracked); the wrist's position does not depend on that twist.
+    Chosen on the benchmark's tuning cells (8 cameras, clean): mean joint error 84.0 mm without,
+    74.2 / 67.4 / 73.4 mm at 10 / 20 / 60; 4 cameras 128.0 -> 129.1 mm at 20."""
     landmark_restart: bool = False
     """With ``init: landmarks``: solve every frame from both the previous pose and the
     landmarks' pose, and keep the lower cost."""
@@ -304,7 +310,7 @@ def validate(cfg: RunConfig) -> None:
     if cfg.icp.init == "landmarks" and cfg.silhouettes.method != "mediapipe":
         raise ConfigError("config key 'icp.init': 'landmarks' needs silhouettes.method=mediapipe (the "
                           f"landmarks come from its pose model), got silhouettes.method={cfg.silhouettes.method!r}")
-    for key in ("knee_hinge_weight", "temporal_weight", "landmark_weight"):
+    for key in ("knee_hinge_weight", "elbow_hinge_weight", "temporal_weight", "landmark_weight"):
         if getattr(cfg.icp, key) < 0:
             raise ConfigError(f"config key 'icp.{key}' must be >= 0, got {getattr(cfg.icp, key)}")
     if cfg.icp.landmark_smooth > 1 and cfg.icp.landmark_smooth % 2 == 0:

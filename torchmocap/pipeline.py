@@ -540,16 +540,19 @@ class Pipeline:
         return cast(poses), cast(joints), cast(w * c.landmark_weight), warns
 
     def knee_hinges(self, model):
-        """The soft knee hinges of ``icp.knee_hinge_weight`` (None when 0): thigh/shank pairs,
-        the thighs' medio-lateral rest axes (column Y of their anatomical frames), the weights."""
-        w = self.config.icp.knee_hinge_weight
-        if w <= 0:
-            return None
+        """The soft hinges of ``icp.knee_hinge_weight`` and ``icp.elbow_hinge_weight`` (None when
+        both are 0): (proximal, distal) segment pairs, the proximal segments' medio-lateral rest
+        axes (column Y of their anatomical frames: the flexion axes), the weights."""
+        c = self.config.icp
         si = names.SEGMENT_INDEX
-        pairs = torch.tensor([[si["left_thigh"], si["left_shank"]], [si["right_thigh"], si["right_shank"]]],
-                             device=self.device)
+        spec = [(c.knee_hinge_weight, "thigh", "shank"), (c.elbow_hinge_weight, "upper_arm", "forearm")]
+        rows = [([si[f"{side}_{p}"], si[f"{side}_{d}"]], w) for w, p, d in spec if w > 0
+                for side in ("left", "right")]
+        if not rows:
+            return None
+        pairs = torch.tensor([r for r, _ in rows], device=self.device)
         axes = model.rest_frames[pairs[:, 0], :3, 1].to(self.device, self.dtype)
-        return pairs, axes, torch.full((2,), float(w), dtype=self.dtype, device=self.device)
+        return pairs, axes, torch.tensor([float(w) for _, w in rows], dtype=self.dtype, device=self.device)
 
     def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
         """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`).
