@@ -44,7 +44,7 @@ body:
   min_skin_weight: 0.8
   hull_volume_factor: 1.15
 icp:
-  iterations: 15
+  iterations: 25
   w_point: 1.0
   w_joint: 100.0
   joint_weights: {}

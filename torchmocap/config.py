@@ -106,8 +106,10 @@ class BodyConfig:
 
 @dataclass
 class ICPConfig:
-    iterations: int = 15
-    """Gauss-Newton iterations per frame (fresh correspondences each)."""
+    iterations: int = 25
+    """Gauss-Newton iterations per frame (fresh correspondences each). On the benchmark's tuning
+    cells (with the elbow hinge) 15 / 25 / 40 gave 67.4 / 61.2 / 65.6 mm with 8 cameras and
+    129.1 / 118.3 mm (15 / 25) with 4."""
     w_point: float = 1.0
     """Weight w_H of the point term."""
     w_joint: float = 100.0

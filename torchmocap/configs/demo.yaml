@@ -8,7 +8,7 @@ hull:
 body:
   num_points: 3000
 icp:
-  iterations: 15
+  iterations: 25
   backend: kdtree
 output:
   overlays: true
