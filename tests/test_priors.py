@@ -79,16 +79,16 @@ def test_pipeline_hinges_for_knees_and_elbows():
 
     model = load_repository().model(0).to(dtype=F64)
     pairs, axes, w = Pipeline(load_config(None, ["icp.knee_hinge_weight=5", "icp.elbow_hinge_weight=7"]),
-                              progress=False).knee_hinges(model)
+                              progress=False).hinges(model)
     si = SEGMENT_INDEX
     assert pairs.tolist() == [[si["left_thigh"], si["left_shank"]], [si["right_thigh"], si["right_shank"]],
                               [si["left_upper_arm"], si["left_forearm"]], [si["right_upper_arm"], si["right_forearm"]]]
     assert w.tolist() == [5.0, 5.0, 7.0, 7.0]
     torch.testing.assert_close(axes, model.rest_frames[pairs[:, 0], :3, 1].to(axes))
-    only_elbows = Pipeline(load_config(None, ["icp.knee_hinge_weight=0"]), progress=False).knee_hinges(model)
+    only_elbows = Pipeline(load_config(None, ["icp.knee_hinge_weight=0"]), progress=False).hinges(model)
     assert only_elbows[0].tolist() == pairs[2:].tolist()
     assert Pipeline(load_config(None, ["icp.knee_hinge_weight=0", "icp.elbow_hinge_weight=0"]),
-                    progress=False).knee_hinges(model) is None
+                    progress=False).hinges(model) is None
     # flex the left elbow by 60 deg about the hinge axis, about the elbow joint: free
     T = torch.eye(4, dtype=F64).repeat(1, S, 1, 1)
     up, fo = si["left_upper_arm"], si["left_forearm"]

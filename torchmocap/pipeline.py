@@ -1,5 +1,5 @@
-"""The end-to-end pipeline: capture -> silhouettes -> hulls -> model selection -> tracking ->
-kinematics -> run folder.
+"""The end-to-end pipeline: capture -> (calibration refinement) -> silhouettes -> hulls -> model
+selection -> tracking -> kinematics -> run folder.
 
 :class:`Pipeline` exposes every stage as a method so that each can be called alone (from a
 notebook, a training loop or a test); :meth:`Pipeline.run` chains them and writes the run folder
@@ -539,7 +539,7 @@ class Pipeline:
         warns = [f"landmarks: {w_}" for w_ in warns]
         return cast(poses), cast(joints), cast(w * c.landmark_weight), warns
 
-    def knee_hinges(self, model):
+    def hinges(self, model):
         """The soft hinges of ``icp.knee_hinge_weight`` and ``icp.elbow_hinge_weight`` (None when
         both are 0): (proximal, distal) segment pairs, the proximal segments' medio-lateral rest
         axes (column Y of their anatomical frames: the flexion axes), the weights."""
@@ -592,7 +592,7 @@ class Pipeline:
                 # relative motion shows the subject's joints rather than the model's
                 o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
-                              hinges=self.knee_hinges(model))
+                              hinges=self.hinges(model))
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **extra)
         self.tracked_joints = joints
         self._tic("track", t0)
