@@ -500,6 +500,13 @@ def test_hull_mesh_of_sphere(rig):
     assert abs(mesh.volume - v) / v < 0.06
     r = np.linalg.norm(mesh.vertices - s.c.numpy(), axis=1)
     assert 0.28 < r.min() and r.max() < 0.36
+    # a frame number in the grid's place is refused, not silently taken as the grid
+    with pytest.raises(ShapeError, match="frame="):
+        hull_mesh(out, 0)
+    with pytest.raises(ShapeError, match="carries its own grid"):
+        hull_mesh(out, out)
+    same = hull_mesh(out.occupancy, out)  # a bare occupancy with its grid
+    assert len(same.faces) == len(mesh.faces)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

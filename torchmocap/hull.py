@@ -813,7 +813,12 @@ def _finish(grid: VoxelGrid, occ: torch.Tensor, camera_valid: torch.Tensor, rig:
 
 
 def _occ_of(grid_or_occ, grid: VoxelGrid | None) -> tuple[torch.Tensor, VoxelGrid]:
+    if grid is not None and not isinstance(grid, VoxelGrid):
+        raise ShapeError(f"the second argument must be the VoxelGrid of a bare occupancy, got {grid!r} "
+                         "(to pick a frame, pass frame=...)")
     if isinstance(grid_or_occ, VoxelGrid):
+        if grid is not None:
+            raise ShapeError("a carved VoxelGrid carries its own grid; pass no second grid")
         if grid_or_occ.occupancy is None:
             raise ShapeError("the VoxelGrid has no occupancy yet; carve it first")
         return grid_or_occ.occupancy, grid_or_occ
