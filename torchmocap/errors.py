@@ -27,6 +27,10 @@ class ConfigError(TorchmocapError):
     """A configuration key or value is invalid."""
 
 
+class MissingExtraError(TorchmocapError, ImportError):
+    """An optional dependency (a pip extra) is not installed; the message names the pip command."""
+
+
 class ShapeError(ValueError):
     """A tensor has the wrong shape."""
 

@@ -39,7 +39,7 @@ import kornia
 import numpy as np
 import torch
 
-from torchmocap.errors import ConfigError, ShapeError, TorchmocapError, check_shape
+from torchmocap.errors import ConfigError, MissingExtraError, ShapeError, TorchmocapError, check_shape
 
 __all__ = [
     "MEDIAPIPE_INSTALL",
@@ -70,10 +70,6 @@ MEDIAPIPE_INSTALL = (
 _BACKENDS = ("auto", "kornia", "opencv")
 _HAS_UNION_FIND = hasattr(kornia.contrib, "connected_components_union_find")
 _MEDIAN_ROWS = 128  # rows per block in median_background
-
-
-class MissingExtraError(TorchmocapError, ImportError):
-    """An optional dependency (a pip extra) is not installed."""
 
 
 @dataclass(frozen=True)
