@@ -263,3 +263,22 @@ def test_joint_reprojection_against_projected_landmarks():
     rest = d.clone()
     rest[2, 0] = 0
     assert float(torch.nan_to_num(rest).abs().max()) < 1e-9
+
+
+def test_smallest_rotation_turns_u_onto_v_by_the_angle_between_them():
+    from torchmocap.utils import smallest_rotation
+
+    g = torch.Generator().manual_seed(5)
+    u = torch.randn(50, 3, generator=g, dtype=F64)
+    v = torch.randn(50, 3, generator=g, dtype=F64)
+    v[0] = 2.5 * u[0]  # parallel
+    v[1] = -0.3 * u[1]  # opposite
+    v[2] = -torch.tensor([1.0, 0.0, 0.0], dtype=F64)  # opposite along x (the fallback axis)
+    u[2] = torch.tensor([3.0, 0.0, 0.0], dtype=F64)
+    R = smallest_rotation(u, v)
+    un, vn = torch.nn.functional.normalize(u, dim=-1), torch.nn.functional.normalize(v, dim=-1)
+    torch.testing.assert_close((R @ un[..., None])[..., 0], vn, atol=1e-12, rtol=0)
+    torch.testing.assert_close(R.transpose(-1, -2) @ R, torch.eye(3, dtype=F64).expand(50, 3, 3), atol=1e-12, rtol=0)
+    angle = roma.rotmat_to_rotvec(R).norm(dim=-1)
+    torch.testing.assert_close(angle, torch.arccos((un * vn).sum(-1).clamp(-1, 1)), atol=1e-7, rtol=0)
+    torch.testing.assert_close(R[0], torch.eye(3, dtype=F64))

@@ -8,7 +8,7 @@ across the calibrated cameras they give the joints of the first frame, and from 
 pose per segment, a start close enough for the articulated ICP.
 
 Functions:
-    :func:`detect_landmarks` (needs the mediapipe extra), :func:`triangulate_landmarks`,
+    :func:`detect_landmarks` and :func:`detect_landmarks_sequence` (need the mediapipe extra), :func:`triangulate_landmarks`,
     :func:`joints_from_landmarks`, :func:`poses_from_joints`, :func:`start_poses` and
     :func:`sequence_from_landmarks` (pure tensor code). The pipeline uses the last one with the
     landmarks that :class:`~torchmocap.silhouettes.MediaPipeSegmenter` returns beside its masks
@@ -23,15 +23,15 @@ which has no side: the subject's left is ``up × forward`` with forward from the
 from __future__ import annotations
 
 import itertools
-import math
+from typing import Iterable
 
 import numpy as np
-import roma
 import torch
 
 from . import names
 from .cameras import CameraRig, triangulate_rays
 from .errors import TorchmocapError, check_shape
+from .utils import smallest_rotation
 
 #: BlazePose landmark indices used here.
 LM = {
@@ -56,22 +56,43 @@ def detect_landmarks(frames: torch.Tensor, sizes: torch.Tensor, model_complexity
         pixels (C, 33, 2) float64 and visibility (C, 33) float64 in [0, 1] (0 where no person
         was found).
     """
+    check_shape(frames, ["C", "3", "H", "W"], "frames")
+    px, vis = detect_landmarks_sequence([frames], sizes, model_complexity)
+    return px[0], vis[0]
+
+
+def detect_landmarks_sequence(frames: Iterable[torch.Tensor], sizes: torch.Tensor, model_complexity: int = 1):
+    """BlazePose landmarks of several frames in every camera, with one pose model.
+
+    Every image is processed on its own (MediaPipe's static-image mode), so the result of a frame
+    does not depend on the others; the model is loaded once.
+
+    Args:
+        frames: T tensors (C, 3, H, W) uint8 RGB (an iterable, so they can be read one by one).
+        sizes: (C, 2) (width, height) of each camera's image.
+
+    Returns:
+        pixels (T, C, 33, 2) float64 and visibility (T, C, 33) float64 (0 where no person was
+        found).
+    """
     from .silhouettes import _import_mediapipe, landmark_pixels
 
-    check_shape(frames, ["C", "3", "H", "W"], "frames")
     mp_pose = _import_mediapipe("landmark detection")
-    C = frames.shape[0]
-    px = np.zeros((C, 33, 2))
-    vis = np.zeros((C, 33))
+    px, vis = [], []
     with mp_pose.Pose(static_image_mode=True, model_complexity=model_complexity) as pose:
-        for c in range(C):
-            w, h = int(sizes[c, 0]), int(sizes[c, 1])
-            img = frames[c, :, :h, :w].permute(1, 2, 0).contiguous().cpu().numpy()
-            res = pose.process(img)
-            if res.pose_landmarks is None:
-                continue
-            px[c], vis[c] = landmark_pixels(res.pose_landmarks, w, h)
-    return torch.from_numpy(px), torch.from_numpy(vis)
+        for f in frames:
+            C = f.shape[0]
+            p, v = np.zeros((C, 33, 2)), np.zeros((C, 33))
+            for c in range(C):
+                w, h = int(sizes[c, 0]), int(sizes[c, 1])
+                img = f[c, :, :h, :w].permute(1, 2, 0).contiguous().cpu().numpy()
+                res = pose.process(img)
+                if res.pose_landmarks is None:
+                    continue
+                p[c], v[c] = landmark_pixels(res.pose_landmarks, w, h)
+            px.append(p)
+            vis.append(v)
+    return torch.from_numpy(np.stack(px)), torch.from_numpy(np.stack(vis))
 
 
 def triangulate_landmarks(pixels: torch.Tensor, visibility: torch.Tensor, rig: CameraRig,
@@ -216,25 +237,6 @@ def _kabsch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return T
 
 
-def _align(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """(3, 3) smallest rotation turning direction u onto direction v."""
-    u = torch.nn.functional.normalize(u, dim=0)
-    v = torch.nn.functional.normalize(v, dim=0)
-    ax = torch.linalg.cross(u, v)
-    s, c = ax.norm(), torch.clamp(u @ v, -1.0, 1.0)
-    if float(s) < 1e-9:
-        if float(c) > 0:
-            return torch.eye(3, dtype=u.dtype, device=u.device)
-        # half turn about any axis normal to u
-        p = torch.linalg.cross(u, torch.tensor([1.0, 0.0, 0.0], dtype=u.dtype, device=u.device))
-        if float(p.norm()) < 1e-6:
-            p = torch.linalg.cross(u, torch.tensor([0.0, 1.0, 0.0], dtype=u.dtype, device=u.device))
-        ax, ang = torch.nn.functional.normalize(p, dim=0), math.pi
-    else:
-        ax, ang = ax / s, float(torch.atan2(s, c))
-    return roma.rotvec_to_rotmat(ax * ang)
-
-
 def poses_from_joints(rest_joints: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
     """One rigid world-from-rest pose per segment that moves the rest joints near ``joints``.
 
@@ -275,7 +277,7 @@ def poses_from_joints(rest_joints: torch.Tensor, joints: torch.Tensor) -> torch.
         R = Rp
         jd = distal.get(s)
         if jd is not None:
-            R = _align(Rp @ (r[jd] - r[jp]), joints[jd] - joints[jp]) @ Rp
+            R = smallest_rotation(Rp @ (r[jd] - r[jp]), joints[jd] - joints[jp]) @ Rp
         anchor = joints[jp] if s != names.SEGMENT_INDEX["head"] else poses[par, :3, :3] @ r[jp] + poses[par, :3, 3]
         poses[s, :3, :3] = R
         poses[s, :3, 3] = anchor - R @ r[jp]

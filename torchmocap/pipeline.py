@@ -239,7 +239,7 @@ class Pipeline:
             RMS in pixels before and after), or None when ``calibration.refine`` is ``none``.
         """
         from .calibration.refine import landmark_correspondences, refine_rotations
-        from .init_pose import detect_landmarks
+        from .init_pose import detect_landmarks_sequence
 
         c = self.config.calibration
         if c.refine == "none":
@@ -250,16 +250,16 @@ class Pipeline:
         n = min(len(indices), c.refine_frames)
         pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
         rig = capture.rig
-        pixels, vis = [], []
         bar = self._bar(len(pick), "calibration landmarks")
-        for i in pick:
-            p, v = detect_landmarks(capture.read_frames([i])[0], rig.sizes,
-                                    self.config.silhouettes.mediapipe_complexity)
-            pixels.append(p)
-            vis.append(v)
-            bar.update(1)
+
+        def frames():  # read one frame at a time
+            for i in pick:
+                yield capture.read_frames([i])[0]
+                bar.update(1)
+
+        pixels, vis = detect_landmarks_sequence(frames(), rig.sizes, self.config.silhouettes.mediapipe_complexity)
         bar.close()
-        P, W, used = landmark_correspondences(torch.stack(pixels), torch.stack(vis), rig)
+        P, W, used = landmark_correspondences(pixels, vis, rig)
         if len(used) == 0:
             raise TorchmocapError(f"calibration.refine=landmarks: no two cameras found the person in "
                                   f"any of frames {pick}")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from typing import Iterator
 
 import torch
@@ -24,3 +25,28 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def smallest_rotation(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """The smallest rotations (..., 3, 3) turning directions u (..., 3) onto directions v (..., 3).
+
+    Parallel directions give the identity; opposite ones a half turn about an axis normal to u.
+    """
+    import roma
+
+    u = torch.nn.functional.normalize(u, dim=-1)
+    v = torch.nn.functional.normalize(v, dim=-1)
+    ax = torch.linalg.cross(u, v, dim=-1)
+    s = ax.norm(dim=-1, keepdim=True)
+    c = (u * v).sum(-1, keepdim=True).clamp(-1.0, 1.0)
+    ex = torch.zeros_like(u)
+    ex[..., 0] = 1.0
+    ey = torch.zeros_like(u)
+    ey[..., 1] = 1.0
+    p = torch.linalg.cross(u, ex, dim=-1)
+    p = torch.where(p.norm(dim=-1, keepdim=True) < 1e-6, torch.linalg.cross(u, ey, dim=-1), p)
+    degenerate = s < 1e-9
+    axis = torch.where(degenerate, torch.nn.functional.normalize(p, dim=-1), ax / s.clamp_min(1e-30))
+    angle = torch.where(degenerate, torch.where(c > 0, torch.zeros_like(c), torch.full_like(c, math.pi)),
+                        torch.atan2(s, c))
+    return roma.rotvec_to_rotmat(axis * angle)

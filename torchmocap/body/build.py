@@ -44,7 +44,9 @@ import numpy as np
 import torch
 
 from torchmocap import names
-from torchmocap.body.model import ArticulatedModel, mesh_volume, stature
+from torchmocap.body.model import ArticulatedModel, _apply, mesh_volume, stature
+from torchmocap.body.model import posed_joints as posed_joint_centres
+from torchmocap.utils import smallest_rotation
 
 ANNY_TOPOLOGY = "anny-noeyes-notongue"
 """anny topology used: the full body without eyes and tongue (a single watertight surface)."""
@@ -653,22 +655,13 @@ def reference_model_index(phenotype: np.ndarray) -> int:
     return int(np.argmin(np.abs(P - REFERENCE_PHENOTYPE).sum(1)))
 
 
-def _transform_points(transforms: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    return (transforms[..., :3, :3] @ points.unsqueeze(-1)).squeeze(-1) + transforms[..., :3, 3]
-
-
 def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) minimal rotation taking the direction of a (..., 3) to that of b (..., 3)."""
-    import roma
-
-    a, b = _normalize(a), _normalize(b)
-    axis = torch.linalg.cross(a, b, dim=-1)
-    sin = axis.norm(dim=-1, keepdim=True)
-    cos = (a * b).sum(-1, keepdim=True)
+    cos = (_normalize(a) * _normalize(b)).sum(-1)
     if bool((cos < -1.0 + 1e-9).any()):
         raise ValueError("hanging_arm_poses: an arm points straight up; the rotation that brings "
                          "it down is not unique")
-    return roma.rotvec_to_rotmat(axis / sin.clamp_min(1e-30) * torch.atan2(sin, cos))
+    return smallest_rotation(a, b)
 
 
 def _rotation_about(rotation: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
@@ -714,26 +707,12 @@ def hanging_arm_poses(joints: torch.Tensor) -> torch.Tensor:
     for side in ("left", "right"):
         s, e, w = (joints[..., J[f"{side}_{n}"], :] for n in ("shoulder", "elbow", "wrist"))
         upper = _rotation_about(_rotation_between(e - s, down), s)
-        e1, w1 = _transform_points(upper, e), _transform_points(upper, w)
+        e1, w1 = _apply(upper, e), _apply(upper, w)
         lower = _rotation_about(_rotation_between(w1 - e1, down), e1) @ upper
         poses[..., seg[f"{side}_upper_arm"], :, :] = upper
         poses[..., seg[f"{side}_forearm"], :, :] = lower
         poses[..., seg[f"{side}_hand"], :, :] = lower
     return poses
-
-
-def posed_joint_centres(poses: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
-    """Joint centres moved with their distal segment (as ``ArticulatedModel.posed_joints``).
-
-    Args:
-        poses: (..., S, 4, 4) world-from-rest poses.
-        joints: (..., J, 3) rest joint centres.
-
-    Returns:
-        (..., J, 3).
-    """
-    distal = torch.tensor([c for (_, c) in names.JOINT_PAIRS], device=poses.device)
-    return _transform_points(poses.index_select(-3, distal), joints)
 
 
 def ray_outermost_hit(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,

@@ -36,12 +36,27 @@ __all__ = [
     "mesh_volume",
     "stature",
     "sample_surface",
+    "posed_joints",
 ]
 
 
 def _apply(transforms: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """``R x + t`` for (..., 4, 4) transforms and (..., 3) points (broadcast)."""
     return (transforms[..., :3, :3] @ points.unsqueeze(-1)).squeeze(-1) + transforms[..., :3, 3]
+
+
+def posed_joints(transforms: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+    """Joint centres moved with their distal segment.
+
+    Args:
+        transforms: (..., S, 4, 4) world-from-rest poses.
+        joints: (..., J, 3) rest joint centres.
+
+    Returns:
+        (..., J, 3).
+    """
+    distal = torch.tensor([c for (_, c) in names.JOINT_PAIRS], device=transforms.device)
+    return _apply(transforms.index_select(-3, distal), joints)
 
 
 def rigid_transform(
@@ -425,5 +440,4 @@ class ArticulatedModel(nn.Module):
         Returns:
             (..., J, 3) joint centres.
         """
-        distal = torch.tensor([c for (_, c) in names.JOINT_PAIRS], device=self.joints.device)
-        return _apply(transforms.index_select(-3, distal), self.joints)
+        return posed_joints(transforms, self.joints)
