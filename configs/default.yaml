@@ -58,6 +58,10 @@ icp:
   temporal_weight: 0.0
   knee_hinge_weight: 20.0
   elbow_hinge_weight: 20.0
+  wrist_weight: 0.0
+  limit_weight: 0.0
+  knee_min_flexion_deg: -5.0
+  elbow_min_flexion_deg: -5.0
   landmark_restart: false
   landmark_smooth: 9
   landmark_max_error_px: 25.0
@@ -66,6 +70,9 @@ icp:
   first_frame_coarse_iterations: 20
   first_frame_symmetric: false
   constant_velocity: true
+  frame_coarse_iterations: 10
+  frame_coarse_distance: 0.2
+  frame_coarse_points: 0
   refine_joints: 0
   refine_joint_scale: 0.05
   joint_prior: 0.3

@@ -436,6 +436,38 @@ def test_tracker_starts_from_given_poses_and_restarts():
         plain.track(hull, anchors=torch.zeros(T, NUM_JOINTS, 3, dtype=F64))
 
 
+def test_per_frame_coarse_stage_follows_a_fast_arm():
+    """A right arm raised forward by 80° per frame (the wrist moves about 0.6 m between frames,
+    far beyond the 10 cm gate) is lost by the regular solve and followed with the per-frame
+    coarse stage (``frame_coarse_iterations``: nearly hard joints, both matching directions,
+    a wide gate). Truth: the joints of the posed data body."""
+    from torchmocap.names import JOINT_INDEX
+
+    T = 4
+    body = procedural_body(6000, seed=1)
+    model = procedural_body(3000, seed=2, scale=1.02)
+    rv = torch.zeros(T, S, 3, dtype=F64)
+    ang = torch.arange(T, dtype=F64) * math.radians(80)
+    rv[:, SEGMENT_INDEX["right_upper_arm"], 1] = -ang
+    rv[:, SEGMENT_INDEX["left_upper_arm"], 1] = -0.5 * ang
+    root = torch.zeros(T, 3, dtype=F64)
+    root[:, 0] = 0.02 * torch.arange(T, dtype=F64)
+    truth = forward_kinematics(roma.rotvec_to_rotmat(rv), root, body.joints)
+    hull = transform_points(truth, body.points, body.labels)
+    gt = joint_predictions(truth, body.joints)[0]
+    wrist = JOINT_INDEX["right_wrist"]
+    err = {}
+    for k, keep in ((0, 0), (10, 0), (10, 1000)):  # (coarse iterations, hull points it uses)
+        o = TrackerOptions(icp=ICPOptions(max_distance=0.1, max_iterations=25), frame_coarse_iterations=k,
+                           frame_coarse_points=keep)
+        res = Tracker(model.points, model.labels, model.joints, options=o).track(hull)
+        err[k, keep] = (res.joint_centers - gt).norm(dim=-1)
+        print(f"coarse {k} ({keep or 'all'} hull points): right wrist {(err[k, keep][:, wrist] * 1000).round().tolist()} mm")
+    assert err[0, 0][1:, wrist].max() > 0.3  # lost from the first fast frame on
+    for key in ((10, 0), (10, 1000)):  # followed, with the whole hull or every 6th point of it (weighted 6)
+        assert err[key][:, wrist].max() < 0.03
+        assert err[key].mean() < 0.01
+
 def test_yaw_hypotheses_when_standing_still():
     body = procedural_body(3000, seed=1)
     model = procedural_body(1500, seed=2)

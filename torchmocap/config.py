@@ -152,6 +152,24 @@ class ICPConfig:
     supination are then not tracked); the wrist's position does not depend on that twist.
     Chosen on the benchmark's tuning cells (8 cameras, clean): mean joint error 84.0 mm without,
     74.2 / 67.4 / 73.4 mm at 10 / 20 / 60; 4 cameras 128.0 -> 129.1 mm at 20."""
+    wrist_weight: float = 0.0
+    """Weight of a soft rotational spring at each wrist: forearm and hand turn two axes of the
+    forearm's frame alike, which holds the hand's whole rotation against the forearm (a hull
+    says little about a hand's orientation; in units of one point pair; 0: off). Off: on the
+    benchmark's tuning cells 5 / 20 / 100 gave 43.6 / 43.5 / 43.7 mm against 38.7 with 8
+    cameras (85.9 against 77.0 mm with 4 at 20), though the tracked hands spun by up to 170 deg
+    against the forearms without it."""
+    limit_weight: float = 0.0
+    """Weight of one-sided flexion limits at the knees and elbows: a joint flexed less than
+    ``knee_min_flexion_deg`` / ``elbow_min_flexion_deg`` (over-extended) costs
+    ``w (sin(min) - sin(flexion))^2`` (:func:`torchmocap.priors.limit_cost`; in units of one
+    point pair; 0: off). Off: on the benchmark's tuning cells 20 / 100 gave 42.4 / 38.8 mm
+    against 38.7 with 8 cameras and 76.0 / 77.8 against 77.0 with 4 (a first-frame knee bent
+    -57 deg the wrong way was held at +14 deg, but the error did not fall)."""
+    knee_min_flexion_deg: float = -5.0
+    """The knees' smallest flexion (degrees, negative: hyperextension) under ``limit_weight``."""
+    elbow_min_flexion_deg: float = -5.0
+    """The elbows' smallest flexion (degrees) under ``limit_weight``."""
     landmark_restart: bool = False
     """With ``init: landmarks``: solve every frame from both the previous pose and the
     landmarks' pose, and keep the lower cost."""
@@ -170,6 +188,20 @@ class ICPConfig:
     """Use hull -> model pairs as well in the regular first-frame solve."""
     constant_velocity: bool = True
     """Predict each frame from the two before it."""
+    frame_coarse_iterations: int = 10
+    """Iterations of a coarse stage before every later frame's regular solve: nearly hard
+    joints, both matching directions, a ``frame_coarse_distance`` gate and no normal test
+    (0: off). It catches limbs that move farther between frames than ``max_distance`` (a
+    throwing arm at 15 fps moves 10-25 cm). Chosen on the benchmark's tuning cells: 8 cameras
+    clean 61.2 mm without, 40.6 / 40.1 mm with 10 / 20 iterations at a 0.3 m gate, 38.7 mm with
+    10 at 0.2 m; 4 cameras 118.3 -> 78.4 / 77.0 mm (0.3 / 0.2 m)."""
+    frame_coarse_distance: float = 0.2
+    """The gate (m) of that per-frame coarse stage."""
+    frame_coarse_points: int = 0
+    """Hull points that per-frame coarse stage uses (evenly strided, each hull -> model pair
+    weighted by the stride; 0: all of them). The stage makes tracking about 2.5-3x slower (demo:
+    2.1-2.6 -> 5.7-7.3 s); 3000 points: 4.4-5.1 s, tuning cells 38.7 -> 40.3 mm with 8 cameras,
+    77.0 -> 76.7 mm with 4 (within the cells' scatter)."""
     refine_joints: int = 0
     """Passes of functional joint-centre refinement: the joints are re-estimated from the tracked
     segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints).

@@ -125,6 +125,9 @@ class ICPOptions:
     """Also match each hull point to its nearest model point."""
     damping: float = 1e-4
     """Initial Levenberg–Marquardt damping factor (relative to the diagonal)."""
+    hull_pair_weight: float = 1.0
+    """With ``symmetric``: weight of each hull -> model pair (e.g. the stride of a thinned hull,
+    so that the pairs pull as hard as the whole hull's)."""
     max_trials: int = 8
     """Damping increases tried per iteration before the step is given up."""
     xtol: float = 1e-6
@@ -483,9 +486,11 @@ class _Model:
         normals: (M, 3) rest model normals (float64), optional.
         hinges: soft hinges ``(pairs (K, 2), axes (K, 3), weights (K,))`` (float64), optional:
             both segments' images of each axis are posed with the rest (directions, ``h = 0``).
+        limits: joint limits ``(pairs (L, 2), proximal axes (L, 3), distal axes (L, 3), bounds
+            (L,), weights (L,))`` (float64), optional: the axes are posed as directions.
     """
 
-    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None, hinges=None):
+    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None, hinges=None, limits=None):
         f64 = torch.float64
         dev = points.device
         M = self.M = points.shape[0]
@@ -516,6 +521,12 @@ class _Model:
             self.hsign = torch.cat([torch.ones(self.K, dtype=f64, device=dev),
                                     -torch.ones(self.K, dtype=f64, device=dev)])[:, None]
             self.hw = h_w.to(f64).repeat_interleave(3)  # (3K,)
+        self.NL = 0
+        if limits is not None:
+            l_pairs, l_vp, l_vd, l_b, l_w = limits
+            self.NL = l_pairs.shape[0]
+            self.lpairs, self.lb, self.lw = l_pairs, l_b.to(f64), l_w.to(f64)
+            parts.append((torch.cat([l_vp, l_vd]).to(f64), 0.0, torch.cat([l_pairs[:, 0], l_pairs[:, 1]])))
         C = sum(v.shape[0] for v, _, _ in parts)
         vh = torch.cat([torch.cat([v, torch.full_like(v[:, :1], h)], 1) for v, h, _ in parts])  # (C, 4)
         seg = torch.cat([s for _, _, s in parts])
@@ -527,7 +538,10 @@ class _Model:
             o.append(o[-1] + v.shape[0])
         self.s_posed, self.s_d, self.s_cen, self.s_pred, self.s_u = (slice(o[i], o[i + 1]) for i in range(5))
         self.s_normals = slice(o[5], o[6]) if normals is not None else None
-        self.s_hinge = slice(o[-2], o[-1]) if hinges is not None else None
+        k = 5 + (normals is not None)
+        self.s_hinge = slice(o[k], o[k + 1]) if hinges is not None else None
+        k += hinges is not None
+        self.s_limit = slice(o[k], o[k + 1]) if limits is not None else None
         self.onehotT = torch.zeros(M, S, dtype=f64, device=dev).scatter_(1, labels[:, None], 1.0)
         self.ones = torch.ones(1, 1, M, dtype=f64, device=dev)
         fi, fk, L, Ku, Ki = _constants()
@@ -647,6 +661,34 @@ def _hinge_cost(m: _Model, Y):
     u = Y[:, :, m.s_hinge]
     r = u[:, :, :m.K] - u[:, :, m.K:]  # (B, 3, K)
     return (m.hw.view(m.K, 3).T * r * r).sum((1, 2))
+
+
+def _limit_parts(m: _Model, Y):
+    """Posed limit axes ``u_p``, ``u_d`` (B, L, 3) and the residuals ``max(0, b - u_p . u_d)`` (B, L)."""
+    u = Y[:, :, m.s_limit].transpose(1, 2)
+    up, ud = u[:, :m.NL], u[:, m.NL:]
+    return up, ud, (m.lb - (up * ud).sum(-1)).clamp(min=0)
+
+
+def _limit_eq(m: _Model, Y):
+    """The joint limits' ``J^T J``, ``J^T r`` and cost (float64). With the increments of
+    :func:`apply_increment`, ``d(u_p . u_d) = dr_p . (u_p x u_d) + dr_d . (u_d x u_p)``."""
+    B, L, S = Y.shape[0], m.NL, m.S
+    up, ud, r = _limit_parts(m, Y)
+    x = torch.linalg.cross(up, ud) * (r > 0).to(r.dtype)[..., None]  # (B, L, 3); 0 where inactive
+    Jl = torch.zeros(B, L, S, 6, dtype=r.dtype, device=r.device)
+    rows = torch.arange(L, device=r.device)
+    Jl[:, rows, m.lpairs[:, 0], :3] = -x
+    Jl[:, rows, m.lpairs[:, 1], :3] = x
+    Jl = Jl.reshape(B, L, 6 * S)
+    JlW = (Jl * m.lw[:, None]).transpose(1, 2)
+    return JlW @ Jl, (JlW @ r[..., None])[..., 0], (m.lw * r * r).sum(-1)
+
+
+def _limit_cost(m: _Model, Y):
+    """The joint limits' cost (B,) at the posed vectors ``Y``."""
+    r = _limit_parts(m, Y)[2]
+    return (m.lw * r * r).sum(-1)
 
 
 def normal_equations(
@@ -857,6 +899,7 @@ def solve_pose(
     prior_poses: torch.Tensor | None = None,
     prior_weight: float = 0.0,
     hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    limits: tuple[torch.Tensor, ...] | None = None,
 ) -> PoseSolution:
     """Fit the articulated model to B hull point sets (batched soft-joint articulated ICP).
 
@@ -887,6 +930,10 @@ def solve_pose(
         hinges: soft hinges ``(pairs (K, 2) long, axes (K, 3) rest coordinates, weights (K,))``,
             optional: adds :func:`torchmocap.priors.hinge_cost` to F (e.g. the knees, which the
             surface lets twist).
+        limits: one-sided joint limits ``(pairs (L, 2) long, proximal axes a (L, 3), distal
+            axes b (L, 3), bounds c (L,), weights w (L,))``, axes in rest coordinates, optional:
+            adds ``sum_l w_l max(0, c_l - (R_p a_l) . (R_d b_l))^2`` to F
+            (:func:`torchmocap.priors.limit_cost`; e.g. a knee that must not over-extend).
 
     Returns:
         :class:`PoseSolution`; poses in ``points.dtype`` on ``hull.device``.
@@ -901,7 +948,8 @@ def solve_pose(
 
 
 def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_normals, hull_normals, joint_weights,
-                pairs, options, nn, anchors, anchor_weights, prior_poses, prior_weight, hinges) -> PoseSolution:
+                pairs, options, nn, anchors, anchor_weights, prior_poses, prior_weight, hinges,
+                limits) -> PoseSolution:
     """:func:`solve_pose` (its body, run in inference mode)."""
     opt = options or ICPOptions()
     check_shape(hull, ["B", "N", "3"], "hull")
@@ -964,11 +1012,20 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
         check_shape(h_axes, [str(h_pairs.shape[0]), "3"], "hinges axes")
         check_shape(h_w, [str(h_pairs.shape[0])], "hinges weights")
         hinges = (h_pairs.to(dev).long(), h_axes.to(device=dev, dtype=f64), h_w.to(device=dev, dtype=f64))
+    if limits is not None:
+        l_pairs = limits[0]
+        check_shape(l_pairs, ["L", "2"], "limits pairs")
+        nl = str(l_pairs.shape[0])
+        check_shape(limits[1], [nl, "3"], "limits proximal axes")
+        check_shape(limits[2], [nl, "3"], "limits distal axes")
+        check_shape(limits[3], [nl], "limits bounds")
+        check_shape(limits[4], [nl], "limits weights")
+        limits = (l_pairs.to(dev).long(), *(x.to(device=dev, dtype=f64) for x in limits[1:]))
 
     def prior_residual(p):
         return roma.rotmat_to_rotvec(p[..., :3, :3] @ prior_R.transpose(-1, -2))  # (B, S, 3)
 
-    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn, hinges)
+    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn, hinges, limits)
     M = P64.shape[0]
     y2 = None if anchors is None else torch.cat([anchors, anchors], 1)  # (B, 2J, 3)
     w2 = None if anchors is None else torch.cat([anchor_weights, anchor_weights], 1)
@@ -990,6 +1047,8 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
             c = c + prior_weight * (prior_residual(p) ** 2).sum((-1, -2))
         if m.K:
             c = c + _hinge_cost(m, Y)
+        if m.NL:
+            c = c + _limit_cost(m, Y)
         return c, pts, Y
 
     def correspond(p, Y=None):
@@ -1004,7 +1063,10 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
             q, hull, nn, lengths, normals, hull_normals,
             opt.max_distance, min_cos, opt.symmetric, m2h=m2h,
         )
-        corr = Correspondences(corr.src, corr.tgt.to(f64), corr.weight.to(f64), corr.dist)
+        w = corr.weight.to(f64)
+        if opt.symmetric and opt.hull_pair_weight != 1.0:
+            w = torch.cat([w[:, :M], w[:, M:] * opt.hull_pair_weight], 1)
+        corr = Correspondences(corr.src, corr.tgt.to(f64), w, corr.dist)
         return Y, corr, corr.tgt.transpose(1, 2)
 
     lam = torch.full((B,), float(opt.damping), dtype=f64, device=dev)
@@ -1050,6 +1112,9 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
         if m.K:
             H_h, H_g, H_c = _hinge_eq(m, Y)
             JtJ, g, cost = JtJ + H_h, g + H_g, cost + H_c
+        if m.NL:
+            H_l, G_l, C_l = _limit_eq(m, Y)
+            JtJ, g, cost = JtJ + H_l, g + G_l, cost + C_l
         finite = torch.isfinite(cost) & torch.isfinite(g).all(-1) & torch.isfinite(JtJ).flatten(1).all(-1)
         diverged |= ~finite
         track_best(poses, cost, corr)
@@ -1324,6 +1389,14 @@ class TrackerOptions:
     ``first_frame_joint_weight``, symmetric matching, a 0.3 m gate and no normal test (0: off)."""
     first_frame_joint_weight: float = 1e4
     """Joint weight of that coarse stage (nearly hard joints)."""
+    frame_coarse_iterations: int = 0
+    """Iterations of the same coarse stage (nearly hard joints, symmetric matching, a wide gate,
+    no normal test) before every later frame's regular solve (0: off)."""
+    frame_coarse_distance: float = 0.3
+    """The gate (metres) of that per-frame coarse stage."""
+    frame_coarse_points: int = 0
+    """Hull points the per-frame coarse stage uses (evenly strided; 0: all). Its hull->model
+    pairs cost one nearest-neighbour query and one Jacobian row per hull point."""
     constant_velocity: bool = True
     """Start each frame from a constant-velocity prediction of the two previous poses."""
     hard_joints: bool = False
@@ -1378,6 +1451,17 @@ class TrackResult(NamedTuple):
     warnings: list[str]
 
 
+def _thin_hull(hull, lengths, normals, keep: int):
+    """Every k-th real point of a one-frame hull (1, N, 3) (and its normals), so that at most
+    ``keep`` remain (``keep`` <= 0: unchanged), and the ratio of real points to kept ones."""
+    n = hull.shape[1] if lengths is None else int(lengths[0])
+    if keep <= 0 or n <= keep:
+        return hull, lengths, normals, 1.0
+    idx = torch.arange(0, n, math.ceil(n / keep), device=hull.device)
+    out_len = torch.full((1,), idx.numel(), dtype=torch.long if lengths is None else lengths.dtype, device=hull.device)
+    return hull[:, idx], out_len, None if normals is None else normals[:, idx], n / idx.numel()
+
+
 def _best_of(sol: PoseSolution) -> PoseSolution:
     """The sample of lowest cost among the non-diverged ones (all diverged: the lowest cost)."""
     if sol.cost.shape[0] == 1:
@@ -1400,6 +1484,7 @@ class Tracker:
         joint_weights: (J,) per-joint weights of G, optional.
         options: :class:`TrackerOptions`.
         hinges: soft hinges for every solve (``hinges`` of :func:`solve_pose`), optional.
+        limits: joint limits for every solve (``limits`` of :func:`solve_pose`), optional.
     """
 
     def __init__(
@@ -1411,9 +1496,11 @@ class Tracker:
         joint_weights: torch.Tensor | None = None,
         options: TrackerOptions | None = None,
         hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        limits: tuple[torch.Tensor, ...] | None = None,
     ) -> None:
         self.options = options or TrackerOptions()
         self.hinges = hinges
+        self.limits = limits
         _check_model(points, labels, joints, normals, NUM_SEGMENTS)
         self.points, self.labels, self.joints = points, labels, joints
         self.normals, self.joint_weights = normals, joint_weights
@@ -1436,7 +1523,7 @@ class Tracker:
             None if lengths is None else lengths.expand(K), init,
             model_normals=self.normals, hull_normals=None if normals is None else normals.expand(K, -1, -1),
             joint_weights=self.joint_weights, options=opt, anchors=y, anchor_weights=w,
-            prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges,
+            prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges, limits=self.limits,
         )
 
     def track(
@@ -1550,6 +1637,13 @@ class Tracker:
                 K = init.shape[0]
                 prior = {} if o.temporal_weight <= 0 else {"prior_poses": init[:1].expand(K, -1, -1, -1),
                                                             "prior_weight": o.temporal_weight}
+                if o.frame_coarse_iterations > 0:
+                    Hc, Lc, Hnc, stride = _thin_hull(H1, L, Hn, o.frame_coarse_points)
+                    init = self._solve(
+                        Hc, Lc, Hnc, init, o.frame_coarse_iterations, True, anchors=A, hull_pair_weight=stride,
+                        w_G=max(self.icp.w_G, o.first_frame_joint_weight),
+                        max_distance=o.frame_coarse_distance, max_normal_angle=None,
+                    ).poses
                 sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, **prior)
             sol = _best_of(sol)
             if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):

@@ -492,6 +492,9 @@ class Pipeline:
                               first_frame_iterations=c.first_frame_iterations,
                               first_frame_coarse_iterations=c.first_frame_coarse_iterations,
                               first_frame_symmetric=c.first_frame_symmetric,
+                              frame_coarse_iterations=c.frame_coarse_iterations,
+                              frame_coarse_distance=c.frame_coarse_distance,
+                              frame_coarse_points=c.frame_coarse_points,
                               constant_velocity=c.constant_velocity, hard_joints=c.hard_joints,
                               restart=c.init == "landmarks" and c.landmark_restart,
                               temporal_weight=c.temporal_weight)
@@ -540,19 +543,49 @@ class Pipeline:
         return cast(poses), cast(joints), cast(w * c.landmark_weight), warns
 
     def hinges(self, model):
-        """The soft hinges of ``icp.knee_hinge_weight`` and ``icp.elbow_hinge_weight`` (None when
-        both are 0): (proximal, distal) segment pairs, the proximal segments' medio-lateral rest
-        axes (column Y of their anatomical frames: the flexion axes), the weights."""
+        """The soft hinges of ``icp.knee_hinge_weight``, ``icp.elbow_hinge_weight`` and
+        ``icp.wrist_weight`` (None when all are 0): (proximal, distal) segment pairs, their rest
+        axes, the weights. A knee or elbow hinge ties the proximal segment's medio-lateral rest
+        axis (column Y of its anatomical frame: the flexion axis); a wrist ties two axes of the
+        forearm's frame (X and Y), which holds the whole relative rotation of the hand."""
         c = self.config.icp
         si = names.SEGMENT_INDEX
-        spec = [(c.knee_hinge_weight, "thigh", "shank"), (c.elbow_hinge_weight, "upper_arm", "forearm")]
-        rows = [([si[f"{side}_{p}"], si[f"{side}_{d}"]], w) for w, p, d in spec if w > 0
-                for side in ("left", "right")]
+        spec = [(c.knee_hinge_weight, "thigh", "shank", (1,)), (c.elbow_hinge_weight, "upper_arm", "forearm", (1,)),
+                (c.wrist_weight, "forearm", "hand", (0, 1))]
+        rows = [([si[f"{side}_{p}"], si[f"{side}_{d}"]], k, w) for w, p, d, cols in spec if w > 0
+                for side in ("left", "right") for k in cols]
         if not rows:
             return None
-        pairs = torch.tensor([r for r, _ in rows], device=self.device)
-        axes = model.rest_frames[pairs[:, 0], :3, 1].to(self.device, self.dtype)
-        return pairs, axes, torch.tensor([float(w) for _, w in rows], dtype=self.dtype, device=self.device)
+        pairs = torch.tensor([r for r, _, _ in rows], device=self.device)
+        cols = torch.tensor([k for _, k, _ in rows], device=self.device)
+        frames = model.rest_frames.to(self.device, self.dtype)
+        axes = frames[pairs[:, 0], :3, :][torch.arange(len(rows), device=self.device), :, cols]
+        return pairs, axes, torch.tensor([float(w) for _, _, w in rows], dtype=self.dtype, device=self.device)
+
+    def limits(self, model):
+        """The one-sided flexion limits of ``icp.limit_weight`` at the knees and elbows (None when
+        0), for :func:`torchmocap.icp.solve_pose`: (proximal, distal) pairs, the proximal
+        segment's anterior rest axis (column X of its anatomical frame) times the joint's flexion
+        sign (``torchmocap.kinematics``), the distal segment's long rest axis (column Z), the
+        bounds ``sin(icp.knee_min_flexion_deg)`` / ``sin(icp.elbow_min_flexion_deg)``, the
+        weights. The dot product of the two axes is the sine of the flexion angle."""
+        from .kinematics import _FLEXION_SIGN
+
+        c = self.config.icp
+        if c.limit_weight <= 0:
+            return None
+        si = names.SEGMENT_INDEX
+        spec = [("knee", "thigh", "shank", c.knee_min_flexion_deg),
+                ("elbow", "upper_arm", "forearm", c.elbow_min_flexion_deg)]
+        rows = [(si[f"{side}_{p}"], si[f"{side}_{d}"], _FLEXION_SIGN[j], math.sin(math.radians(lo)))
+                for j, p, d, lo in spec for side in ("left", "right")]
+        frames = model.rest_frames.to(self.device, self.dtype)
+        pairs = torch.tensor([[p, d] for p, d, _, _ in rows], device=self.device)
+        sign = torch.tensor([sg for _, _, sg, _ in rows], dtype=self.dtype, device=self.device)
+        a = frames[pairs[:, 0], :3, 0] * sign[:, None]
+        b = frames[pairs[:, 1], :3, 2]
+        bounds = torch.tensor([lo for _, _, _, lo in rows], dtype=self.dtype, device=self.device)
+        return pairs, a, b, bounds, torch.full_like(bounds, float(c.limit_weight))
 
     def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
         """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`).
@@ -592,7 +625,7 @@ class Pipeline:
                 # relative motion shows the subject's joints rather than the model's
                 o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
-                              hinges=self.hinges(model))
+                              hinges=self.hinges(model), limits=self.limits(model))
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **extra)
         self.tracked_joints = joints
         self._tic("track", t0)
