@@ -218,3 +218,29 @@ def test_cli_evaluate_through_main(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert "not a run folder" in err and "missing" in err
+
+
+def test_run_folder_report_draws_the_truth_angles_of_the_run_frames(tmp_path, monkeypatch):
+    """With a truth file, write_run_folder hands report.md's knee plot the truth angles of the
+    run's own frames (here every other frame of the truth), not the first T rows."""
+    import torchmocap.outputs as outputs
+    from torchmocap.config import RunConfig
+    from torchmocap.pipeline import RunResult
+
+    _, truth_csv, tr = _fake_run(tmp_path, T=10)
+    frames = np.array([1, 3, 5, 7])
+    angles = {j: tr["angles"][j][frames] + 1.0 for j in ANGLE_JOINTS}
+    result = RunResult(out=None, times=frames / 30.0, joint_centers=tr["joints"][frames],
+                       poses=np.tile(np.eye(4), (4, names.NUM_SEGMENTS, 1, 1)), angles=angles,
+                       valid=np.ones(4, bool), report={"frames": frames.tolist(), "fps": 30.0}, model_name="m")
+    cfg = RunConfig()
+    cfg.output.overlays = False
+    seen = {}
+    monkeypatch.setattr(outputs, "write_report_md", lambda out, res, truth_angles=None: seen.update(t=truth_angles))
+    out = tmp_path / "out"
+    out.mkdir()
+    outputs.write_run_folder(out, result, cfg, truth=truth_csv)
+    for j in ANGLE_JOINTS:
+        np.testing.assert_allclose(seen["t"][j], tr["angles"][j][frames], rtol=0, atol=1e-9)
+    ev = json.loads((out / "report.json").read_text())["evaluation"]
+    assert ev["knee_flexion_error_deg"]["mean"] == pytest.approx(1.0, abs=1e-6)

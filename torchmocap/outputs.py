@@ -197,18 +197,23 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
         with torch_threads(1):
             overlays = write_overlays(out, result, capture, model, pipeline, video=config.output.overlay_video)
     rep["overlays"] = [str(p.relative_to(out)) for p in overlays]
+    truth_angles = None
     if truth is not None:
         from .evaluate import evaluate_arrays, read_truth
 
         tr = read_truth(truth)
-        rep["evaluation"] = evaluate_arrays(result.joint_centers, result.angles, tr, frames=np.asarray(rep["frames"]))
+        frames = np.asarray(rep["frames"])
+        rep["evaluation"] = evaluate_arrays(result.joint_centers, result.angles, tr, frames=frames)
+        if "angles" in tr:  # the run's frames of the truth angles, for the knee plot
+            truth_angles = {j: np.asarray(a)[frames] for j, a in tr["angles"].items()}
     write_json(out / "report.json", rep)
     if config.output.plots:
-        write_report_md(out, result)
+        write_report_md(out, result, truth_angles=truth_angles)
 
 
-def write_report_md(out: Path, result) -> Path:
-    """report.md with plots: residuals, IoU and joint mismatch over time, trajectories, knees."""
+def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | None = None) -> Path:
+    """report.md with plots: residuals, IoU and joint mismatch over time, trajectories, knees
+    (with ``truth_angles``, joint -> (T, 3) degrees on the run's frames, drawn dashed)."""
     rep = result.report
     t = np.asarray(result.times)
     valid = np.asarray(result.valid, dtype=bool)
@@ -223,7 +228,7 @@ def write_report_md(out: Path, result) -> Path:
     ev = rep.get("evaluation")
     plot_joint_trajectories(pdir / "joint_trajectories.png", t, result.joint_centers)
     if result.angles:
-        plot_knee_angles(pdir / "knee_angles.png", t, result.angles)
+        plot_knee_angles(pdir / "knee_angles.png", t, result.angles, truth=truth_angles)
     lines = [f"# torchmocap run report", "", f"- capture: `{rep['capture']}`",
              f"- frames: {len(t)} ({int(valid.sum())} tracked), {rep['fps']:.3g} fps, cameras: {', '.join(rep['cameras'])}",
              f"- silhouettes: {rep['silhouette_method']}; voxel size {rep['grid']['voxel_size'] * 100:.3g} cm over "
