@@ -107,7 +107,6 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
     from .render import camera_silhouette
 
     cfg = pipeline.config.output
-    T = len(result.times)
     valid_idx = np.nonzero(result.valid)[0]
     if not len(valid_idx):
         return []
@@ -229,7 +228,7 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
     plot_joint_trajectories(pdir / "joint_trajectories.png", t, result.joint_centers)
     if result.angles:
         plot_knee_angles(pdir / "knee_angles.png", t, result.angles, truth=truth_angles)
-    lines = [f"# torchmocap run report", "", f"- capture: `{rep['capture']}`",
+    lines = ["# torchmocap run report", "", f"- capture: `{rep['capture']}`",
              f"- frames: {len(t)} ({int(valid.sum())} tracked), {rep['fps']:.3g} fps, cameras: {', '.join(rep['cameras'])}",
              f"- silhouettes: {rep['silhouette_method']}; voxel size {rep['grid']['voxel_size'] * 100:.3g} cm over "
              f"{[round(v, 2) for v in rep['grid']['bounds_min']]} – {[round(v, 2) for v in rep['grid']['bounds_max']]} m",
