@@ -163,8 +163,8 @@ class ICPConfig:
     """Weight of one-sided flexion limits at the knees and elbows: a joint flexed less than
     ``knee_min_flexion_deg`` / ``elbow_min_flexion_deg`` (over-extended) costs
     ``w (sin(min) - sin(flexion))^2`` (:func:`torchmocap.priors.limit_cost`; in units of one
-    point pair; 0: off). Off: on the benchmark's tuning cells 20 / 100 gave 42.4 / 38.8 mm
-    against 38.7 with 8 cameras and 76.0 / 77.8 against 77.0 with 4 (a first-frame knee bent
+    point pair; 0: off). Off: on the benchmark's tuning cells 20 / 100 / 1000 gave 42.4 / 38.8 /
+    43.9 mm against 38.7 with 8 cameras and 76.0 / 77.8 / 88.0 against 77.0 with 4 (a first-frame knee bent
     -57 deg the wrong way was held at +14 deg, but the error did not fall)."""
     knee_min_flexion_deg: float = -5.0
     """The knees' smallest flexion (degrees, negative: hyperextension) under ``limit_weight``."""
