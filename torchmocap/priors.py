@@ -59,20 +59,29 @@ def hinge_terms(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor,
 
     Args: as :func:`hinge_cost`.
     """
-    from .icp import _hinge_eq, _Model
+    from .icp import _hinge_eq
 
     check_shape(poses, ["B", "S", "4", "4"], "poses")
     check_shape(pairs, ["K", "2"], "pairs")
     check_shape(axes, [str(pairs.shape[0]), "3"], "axes")
-    S = poses.shape[1]
+    m = _bare_model(poses, hinges=(pairs, axes, weights))
+    return _hinge_eq(m, m.pose(poses.to(torch.float64)))
+
+
+def _bare_model(poses: torch.Tensor, **terms):
+    """The solver's ``torchmocap.icp._Model`` without points or joints, for ``poses``' segment
+    count and device, carrying only ``terms`` (``hinges=`` / ``limits=``: long pairs first, the
+    rest cast to float64)."""
+    from .icp import _Model
+
     f64 = torch.float64
     dev = poses.device
     none = torch.zeros(0, 3, dtype=f64, device=dev)
     no_pairs = torch.zeros(0, 2, dtype=torch.long, device=dev)
-    m = _Model(none, torch.zeros(0, dtype=torch.long, device=dev), none, no_pairs,
-               torch.zeros(0, dtype=f64, device=dev), torch.zeros(S, 3, dtype=f64, device=dev), S,
-               hinges=(pairs.to(dev), axes.to(device=dev, dtype=f64), weights.to(device=dev, dtype=f64)))
-    return _hinge_eq(m, m.pose(poses.to(f64)))
+    cast = {k: (v[0].to(dev), *(x.to(device=dev, dtype=f64) for x in v[1:])) for k, v in terms.items()}
+    return _Model(none, torch.zeros(0, dtype=torch.long, device=dev), none, no_pairs,
+                  torch.zeros(0, dtype=f64, device=dev), torch.zeros(poses.shape[1], 3, dtype=f64, device=dev),
+                  poses.shape[1], **cast)
 
 
 def hinge_angles(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
@@ -117,16 +126,9 @@ def limit_terms(poses: torch.Tensor, pairs: torch.Tensor, axes_p: torch.Tensor, 
     """Gauss–Newton contributions of :func:`limit_cost`: ``J^T J`` (B, 6S, 6S), ``J^T r`` (B, 6S)
     and the cost (B,), float64 (the solver's own path, ``torchmocap.icp._limit_eq``, on a model
     without points or joints). Args: as :func:`limit_cost`."""
-    from .icp import _limit_eq, _Model
+    from .icp import _limit_eq
 
     check_shape(poses, ["B", "S", "4", "4"], "poses")
     check_shape(pairs, ["L", "2"], "pairs")
-    S = poses.shape[1]
-    f64 = torch.float64
-    dev = poses.device
-    none = torch.zeros(0, 3, dtype=f64, device=dev)
-    no_pairs = torch.zeros(0, 2, dtype=torch.long, device=dev)
-    lim = (pairs.to(dev), *(x.to(device=dev, dtype=f64) for x in (axes_p, axes_d, bounds, weights)))
-    m = _Model(none, torch.zeros(0, dtype=torch.long, device=dev), none, no_pairs,
-               torch.zeros(0, dtype=f64, device=dev), torch.zeros(S, 3, dtype=f64, device=dev), S, limits=lim)
-    return _limit_eq(m, m.pose(poses.to(f64)))
+    m = _bare_model(poses, limits=(pairs, axes_p, axes_d, bounds, weights))
+    return _limit_eq(m, m.pose(poses.to(torch.float64)))
