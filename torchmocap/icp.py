@@ -1510,9 +1510,10 @@ class Tracker:
         self.icp = icp
 
     def _solve(self, hull, lengths, normals, init, iterations, symmetric=None, anchors=None,
-               prior_poses=None, prior_weight=0.0, **changes):
+               prior_poses=None, prior_weight=0.0, nn=None, **changes):
         """One :func:`solve_pose` with the tracker's model (and hinges) and changed options; a
-        one-frame hull (and its lengths, normals, anchors) is shared by the K starts of ``init``."""
+        one-frame hull (and its lengths, normals, anchors) is shared by the K starts of ``init``;
+        ``nn``: a backend already built on it (:meth:`_hull_nn`), optional."""
         opt = replace(self.icp, max_iterations=iterations, **changes)
         if symmetric is not None:
             opt = replace(opt, symmetric=symmetric)
@@ -1523,8 +1524,14 @@ class Tracker:
             None if lengths is None else lengths.expand(K), init,
             model_normals=self.normals, hull_normals=None if normals is None else normals.expand(K, -1, -1),
             joint_weights=self.joint_weights, options=opt, anchors=y, anchor_weights=w,
-            prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges, limits=self.limits,
+            prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges, limits=self.limits, nn=nn,
         )
+
+    def _hull_nn(self, hull, lengths, K: int):
+        """The nearest-neighbour backend :func:`solve_pose` would build on a one-frame hull shared
+        by K starts, built once for several solves of the frame."""
+        kw = {"voxel_size": self.icp.voxel_size} if self.icp.nn == "voxel" else {}
+        return make_nn(self.icp.nn, **kw).build(hull.expand(K, -1, -1), None if lengths is None else lengths.expand(K))
 
     def track(
         self,
@@ -1637,14 +1644,17 @@ class Tracker:
                 K = init.shape[0]
                 prior = {} if o.temporal_weight <= 0 else {"prior_poses": init[:1].expand(K, -1, -1, -1),
                                                             "prior_weight": o.temporal_weight}
+                nn = None
                 if o.frame_coarse_iterations > 0:
                     Hc, Lc, Hnc, stride = _thin_hull(H1, L, Hn, o.frame_coarse_points)
+                    if Hc is H1:  # the coarse and the regular solve search the same hull
+                        nn = self._hull_nn(H1, L, K)
                     init = self._solve(
                         Hc, Lc, Hnc, init, o.frame_coarse_iterations, True, anchors=A, hull_pair_weight=stride,
                         w_G=max(self.icp.w_G, o.first_frame_joint_weight),
-                        max_distance=o.frame_coarse_distance, max_normal_angle=None,
+                        max_distance=o.frame_coarse_distance, max_normal_angle=None, nn=nn,
                     ).poses
-                sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, **prior)
+                sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, nn=nn, **prior)
             sol = _best_of(sol)
             if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):
                 warnings.append(f"frame {f}: the fit diverged; previous pose kept")
