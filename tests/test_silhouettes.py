@@ -133,14 +133,18 @@ def test_holes_are_filled():
     assert (unfilled & holes).sum() < 0.5 * holes.sum()  # closing alone does not fill it
     masks = subtract_background(frames, plate, max_hole_fraction=1.0)
     assert (masks | ~holes).all()
-    assert torch.equal(masks, subtract_background(frames, plate))  # the default fills every hole
-    # FIDELITY fills only holes up to 0.2 % of the mask: this one (about 10 %) could be a real
-    # loop between limbs and stays open, while the pixels around it are kept.
+    # The default (FIDELITY) fills only holes up to 0.2 % of the mask: this one (about 10 %)
+    # could be a real loop between limbs and stays open, while the pixels around it are kept.
     frac = (holes.flatten(-2).sum(-1).double() / person.flatten(-2).sum(-1)).min()
     assert frac > silhouettes.FIDELITY["max_hole_fraction"]
-    default = subtract_background(frames, plate, max_hole_fraction=silhouettes.FIDELITY["max_hole_fraction"])
+    default = subtract_background(frames, plate)
+    assert torch.equal(default, subtract_background(frames, plate, **silhouettes.FIDELITY))
     assert (default & holes).sum() < 0.1 * holes.sum()
     assert torch.equal(default & ~holes, masks & ~holes)
+    # the clean-up of the first landings (PIXEL_CLEANUP) fills every hole
+    assert torch.equal(masks, subtract_background(frames, plate, **{**silhouettes.PIXEL_CLEANUP,
+                                                                  "reference_size": silhouettes.FIDELITY["reference_size"]}))
+    assert (subtract_background(frames, plate, **silhouettes.PIXEL_CLEANUP) | ~holes).all()
 
 
 def test_radii_scale_with_image_size():

@@ -165,18 +165,19 @@ class TestFrames:
 
     def test_background_subtraction_matches_exact_masks_at_vga(self, anny):
         """The full ``subtract_background`` (thresholds, opening, closing, components, hole
-        filling) with the ``FIDELITY`` clean-up, as a run config sets it
-        (``silhouettes.params``), against the renderer's exact masks, at VGA, on the benchmark's
-        ring, in the views where the closed loops between limbs are largest. The default
-        clean-up (every hole filled, 3-pixel closing), which the tracker did better with, is
-        checked to be worse here, so that this test can fail."""
+        filling) with a run config's default ``silhouettes.params`` (the ``FIDELITY`` clean-up),
+        against the renderer's exact masks, at VGA, on the benchmark's ring, in the views where
+        the closed loops between limbs are largest. The clean-up of the first landings
+        (``PIXEL_CLEANUP``: every hole filled, 3-pixel closing) is checked to be worse here, so
+        that this test can fail."""
         from torchmocap.config import load_config
-        from torchmocap.silhouettes import FIDELITY, SilhouetteParams, fill_holes, mask_iou, subtract_background
+        from torchmocap.silhouettes import (FIDELITY, PIXEL_CLEANUP, SilhouetteParams, fill_holes, mask_iou,
+                                            subtract_background)
 
         demo = Path(__file__).resolve().parents[1] / "torchmocap" / "configs" / "demo.yaml"
-        over = ["silhouettes.method=plate"] + [f"silhouettes.params.{k}={v}" for k, v in FIDELITY.items()]
-        cfg = load_config(demo, over)
+        cfg = load_config(demo, ["silhouettes.method=plate"])
         params = SilhouetteParams(**dict(cfg.silhouettes.params))  # as Pipeline._silhouette_params
+        assert all(getattr(params, k) == v for k, v in FIDELITY.items())
         rig = ring_rig(8, radius=4.0, height=1.6, target_height=0.9, size=(640, 480)).select([1, 3, 6])
         scene = render.make_scene(rig, seed=1)
         plate = torch.from_numpy(render.background_plates(scene)).permute(0, 3, 1, 2)
@@ -186,7 +187,7 @@ class TestFrames:
         for name, T, t in (("gait", 30, 7), ("throw", 24, 14)):  # arms swinging / raised, a stride
             m = motions.ground(motions.get_motion(name, T, 30.0), anny)
             poses[f"{name}[{t}]"] = anny.pose_lbs(anny.forward_kinematics(m.local_rotations, m.root_translation)[t])
-        old = SilhouetteParams()  # the default: radii in pixels, fill every hole
+        old = SilhouetteParams(**PIXEL_CLEANUP)  # radii in pixels, every hole filled
         worst_old, loops = 1.0, 0.0
         for pose, verts in poses.items():
             frames, exact = render.render_frames(verts.float(), anny.faces, rig32, scene, cols, cull_backfaces=True)
@@ -198,7 +199,7 @@ class TestFrames:
             assert (iou >= 0.98).all(), (pose, iou)
             worst_old = min(worst_old, float(mask_iou(subtract_background(fr, plate, old)[0], exact).min()))
             loops = max(loops, float(((fill_holes(exact) & ~exact).flatten(1).sum(1) / exact.flatten(1).sum(1)).max()))
-        # the scenes hold real loops between limbs (> 3 % of a mask) that the default clean-up
+        # the scenes hold real loops between limbs (> 3 % of a mask) that the old clean-up
         # (every hole filled, a 3-pixel closing) gets wrong
         assert loops > 0.03
         assert worst_old < 0.98

@@ -57,6 +57,7 @@ __all__ = [
     "morphology",
     "scaled_radius",
     "FIDELITY",
+    "PIXEL_CLEANUP",
     "subtract_background",
 ]
 
@@ -83,10 +84,14 @@ class SilhouetteParams:
     """Foreground when the luma (ITU-R 601, ``kornia.color.rgb_to_grayscale``) differs from the
     plate's by more than this."""
 
-    color_threshold: float = 0.06
+    color_threshold: float = 0.04
     """Foreground when the chromaticity distortion exceeds this: the RMS over the 3 channels of
     ``F - a·P``, the part of the frame colour F that no brightness scaling a of the plate colour P
-    explains (Horprasert et al., 1999). Brightness changes alone leave it near 0."""
+    explains (Horprasert et al., 1999). Brightness changes alone leave it near 0. At 0.06 a
+    shaded forearm over a grey floor tile (cd 0.060-0.063, luma difference 0.04) was lost in
+    one view, so the hull lost the forearm; against exact masks on the accuracy benchmark's
+    tuning renders (``scripts/silhouette_thresholds.py``) 0.06 -> 0.04 took the missed pixels
+    from 0.73 to 0.32 % of the mask (worst image 4.9 -> 1.3 %) with 1.83 -> 1.93 % extra."""
 
     shadow_min_ratio: float = 0.4
     """α: the darkest brightness ratio a = <F,P>/<P,P> still taken as a shadow."""
@@ -111,9 +116,9 @@ class SilhouetteParams:
     """Disc radius (pixels; pixels at ``reference_size`` when that is set) of the closing that
     bridges thin gaps; 0 disables it."""
 
-    reference_size: int = 0
-    """0 (the default): the radii above are pixels. Otherwise they are pixels of an image whose
-    longer side has this many pixels, and an image of longer side L uses
+    reference_size: int = 1920
+    """0: the radii above are pixels. Otherwise (default 1920, full HD) they are pixels of an
+    image whose longer side has this many pixels, and an image of longer side L uses
     ``round(radius · L / reference_size)`` (half up), so the clean-up covers the same part of
     the body at any resolution: 1920 makes them 0 and 1 at VGA. A closing of 3 px at VGA bridges
     forearm and trunk and fills crotch and armpits (IoU with the exact mask down to 0.973 on
@@ -129,15 +134,17 @@ class SilhouetteParams:
     fill_holes: bool = True
     """Fill background regions that do not touch the image border."""
 
-    max_hole_fraction: float = 1.0
-    """Fill only holes up to this fraction of the image's mask area (1.0, the default: every
-    hole). Closed loops between limbs are real holes and common: on rendered VGA frames of
-    ordinary poses (A-pose arms seen obliquely, a throwing stride, forearms in gait) they were
-    0.7-6 % of the mask and filling them cost up to 8 % IoU; on the Pose2Sim demo the loop
-    between the legs was 5.5 %. Background-subtraction holes (clothes that match the
-    background) can be as large. The default fills them all: a visual hull forgives a filled
-    loop (other views carve it) but not a missed body part, and the tracker did better with it
-    (docs/silhouettes.md: the accuracy cells got worse with ``FIDELITY``)."""
+    max_hole_fraction: float = 0.002
+    """Fill only holes up to this fraction of the image's mask area (default 0.2 %: specks;
+    1.0: every hole). Closed loops between limbs are real holes and common: on rendered VGA
+    frames of ordinary poses (A-pose arms seen obliquely, a throwing stride, forearms in gait)
+    they were 0.7-6 % of the mask and filling them cost up to 8 % IoU; on the Pose2Sim demo the
+    loop between the legs was 5.5 %. Background-subtraction holes (clothes that match the
+    background) can be as large and then stay open. Until the fifth landing every hole was
+    filled with pixel radii (``reference_size`` 0); on the accuracy benchmark's tuning cells
+    this clean-up (with ``color_threshold`` 0.04) took 8 cameras from 31.3 to 28.9 mm (clean)
+    and 31.4 to 28.1 mm (noisy), 4 cameras from 85.6 to 61.8 mm (clean) and 91.9 to 92.4 mm
+    (noisy) (docs/silhouettes.md)."""
 
     backend: str = "auto"
     """Morphology and component labelling: ``"kornia"`` (``kornia.morphology``,
@@ -475,10 +482,13 @@ def morphology(masks: torch.Tensor, radius: int, op: str, backend: str = "auto")
 
 #: Clean-up that keeps the silhouette closest to the true one (radii scaled from full HD, only
 #: specks filled): on rendered VGA frames IoU >= 0.989 with the exact masks, against 0.920 for
-#: the defaults, whose filled loops and 3-pixel closing the tracker nevertheless did better with
-#: (docs/silhouettes.md). ``silhouettes.params: {reference_size: 1920, max_hole_fraction: 0.002}``
-#: in a run config.
+#: the pixel-radius, fill-every-hole clean-up (:data:`PIXEL_CLEANUP`). The defaults since the
+#: fifth landing (docs/silhouettes.md); kept as a name for configs that set it explicitly.
 FIDELITY = {"reference_size": 1920, "max_hole_fraction": 0.002}
+
+#: The clean-up defaults until the fifth landing: 1 / 3-pixel radii at any resolution and every
+#: hole filled. ``silhouettes.params: {reference_size: 0, max_hole_fraction: 1.0}`` in a run config.
+PIXEL_CLEANUP = {"reference_size": 0, "max_hole_fraction": 1.0}
 
 
 def scaled_radius(radius: int, size: tuple[int, int], reference_size: int = 1920) -> int:
