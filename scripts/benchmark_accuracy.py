@@ -60,8 +60,10 @@ from torchmocap.body.repository import Repository  # noqa: E402
 #: Repository models used as TUNING subjects (index -> why). Model 57 is the demo's subject.
 TUNING_SUBJECTS = {57: "male, 1.92 m, 0.152 m^3 (the demo subject)",
                    87: "female, 1.63 m, 0.049 m^3"}
-#: TUNING motions.
-TUNING_MOTIONS = ("gait", "throw")
+#: TUNING motions. "jacks" was added in the fifth landing: the held-out motions stand in place, so
+#: their first frame takes its heading from yaw hypotheses, which gait and throw (the subject
+#: travels) never exercised; jacks stands in place too. The held-out part is unchanged.
+TUNING_MOTIONS = ("gait", "throw", "jacks")
 #: HELD-OUT subjects: never run while choosing parameters.
 HELDOUT_SUBJECTS = {77: "female, 1.55 m, 0.044 m^3",
                     28: "male, 1.75 m, 0.067 m^3"}
@@ -81,8 +83,8 @@ HARD_JOINT_CELLS = ((8, "clean"),)
 #: Std of the subject's own joint-centre displacements (metres), as in the demo.
 JOINT_OFFSET_STD = 0.015
 #: Seconds of each motion covered by the frames (fps = frames / span unless --fps is given):
-#: one gait stride, one squat repetition, the whole throw, the whole turn.
-MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "stand": 1.0}
+#: one gait stride, one squat repetition, the whole throw, the whole turn, two jacks.
+MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "jacks": 2.4, "stand": 1.0}
 
 DEFAULT_FRAMES = 30
 DEFAULT_SIZE = (480, 360)  # the demo's size; --size 640x480 for finer silhouettes

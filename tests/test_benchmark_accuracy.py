@@ -52,8 +52,9 @@ class TestSplit:
         cells = bench.grid_cells("tuning", cameras=(4, 8), noises=("clean", "noisy"))
         soft = [c for c in cells if c.joints == "soft"]
         hard = [c for c in cells if c.joints == "hard"]
-        assert len(soft) == 2 * 2 * 2 * 2
-        assert len(hard) == 2 * 2 and all((c.cameras, c.noise) == (8, "clean") for c in hard)
+        n = len(bench.TUNING_SUBJECTS) * len(bench.TUNING_MOTIONS)
+        assert len(soft) == n * 2 * 2
+        assert len(hard) == n and all((c.cameras, c.noise) == (8, "clean") for c in hard)
         # a hard row shares its soft twin's capture
         assert {c.capture_name for c in hard} <= {c.capture_name for c in soft}
 

@@ -290,6 +290,25 @@ class TestMotions:
         total = torch.where(total > math.pi, total - 2 * math.pi, total).sum()
         assert math.degrees(float(total)) == pytest.approx(360.0, abs=1.0)
 
+    def test_jacks_raise_the_arms_and_spread_the_feet_in_place(self, anny):
+        m = motions.ground(motions.jacks(37, 30.0, period=1.2), anny)
+        poses = anny.forward_kinematics(m.local_rotations, m.root_translation)
+        J = anny.posed_joints(poses)
+        ji = names.JOINT_INDEX
+        wrists = J[:, [ji["left_wrist"], ji["right_wrist"]], 2]
+        shoulders = J[:, [ji["left_shoulder"], ji["right_shoulder"]], 2]
+        top = 18  # t = 0.6 s, half a period: arms up, legs spread
+        assert (wrists[0] < shoulders[0] - 0.3).all()  # hanging at the start
+        assert (wrists[top] > J[top, ji["neck"], 2] + 0.1).all()  # above the head at the top
+        # the ankles spread by about 2 * leg length * sin(15 deg) (a slight knee bend shortens it)
+        gap = (J[:, ji["left_ankle"], :2] - J[:, ji["right_ankle"], :2]).norm(dim=-1)
+        leg = float((anny.joints[ji["left_hip"]] - anny.joints[ji["left_ankle"]]).norm())
+        assert float(gap[top] - gap[0]) == pytest.approx(2 * leg * math.sin(math.radians(15.0)), rel=0.3)
+        # standing in place: the pelvis does not travel, and the second repetition repeats the first
+        pelvis = poses[:, 0, :2, 3]
+        assert float((pelvis - pelvis[0]).norm(dim=-1).max()) < 0.02
+        assert torch.allclose(J[36], J[0], atol=1e-6)
+
     @pytest.mark.parametrize("joint", ["left_knee", "right_knee", "left_hip", "right_shoulder", "left_elbow"])
     def test_joint_rotation_inverts_kinematics(self, joint):
         g = torch.Generator().manual_seed(3)

@@ -41,6 +41,7 @@ __all__ = [
     "squat",
     "throw",
     "turn",
+    "jacks",
     "stand",
     "MOTIONS",
     "get_motion",
@@ -419,6 +420,45 @@ def turn(
     return b.build("turn", "floor")
 
 
+def jacks(
+    T: int,
+    fps: float = 60.0,
+    period: float = 1.2,
+    arm_abduction_deg: float = 120.0,
+    leg_abduction_deg: float = 15.0,
+    arm_adduction_deg: float = 35.0,
+) -> Motion:
+    """Jumping jacks on the spot, without the jump: arms and legs abduct and come back.
+
+    Each repetition (``period`` seconds) raises the arms sideways from hanging
+    (``arm_adduction_deg``) by ``arm_abduction_deg`` in the frontal plane, and spreads the legs by
+    ``leg_abduction_deg`` at each hip with a slight knee bend; the pelvis stays above the origin.
+    A frontal-plane, standing-in-place motion (the first frame's heading cannot come from the
+    centre's travel).
+
+    Args:
+        T: number of frames.
+        fps: frames per second.
+        period: seconds per repetition.
+        arm_abduction_deg: shoulder abduction added at the top.
+        leg_abduction_deg: hip abduction at the top (each side).
+        arm_adduction_deg: shoulder adduction bringing the arms down from the rest A-pose.
+
+    Returns:
+        a :class:`Motion` with contact ``"floor"``.
+    """
+    b = _Builder(T, fps)
+    p = 0.5 * (1 - np.cos(2 * np.pi * b.t / period))  # 0 arms down, legs together .. 1 spread
+    for side in ("left", "right"):
+        b.set(f"{side}_shoulder", 5.0 * p, arm_adduction_deg - arm_abduction_deg * p, 0.0)
+        b.set(f"{side}_elbow", 15.0 - 10.0 * p, 0.0, 0.0)
+        b.set(f"{side}_hip", 3.0 * p, -leg_abduction_deg * p, 0.0)
+        b.set(f"{side}_knee", 10.0 * p, 0.0, 0.0)
+        b.set(f"{side}_ankle", 3.0 * p, 0.0, 0.0)
+    b.set("neck", -3.0 * p, 0.0, 0.0)
+    return b.build("jacks", "floor")
+
+
 def stand(T: int, fps: float = 60.0, arm_adduction_deg: float = 0.0) -> Motion:
     """The rest pose held still (optionally with the arms brought down).
 
@@ -437,6 +477,7 @@ MOTIONS: dict[str, Callable[..., Motion]] = {
     "squat": squat,
     "throw": throw,
     "turn": turn,
+    "jacks": jacks,
     "stand": stand,
 }
 """Motion name -> generator ``f(T, fps, **options) -> Motion``."""
