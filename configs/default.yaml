@@ -73,7 +73,7 @@ icp:
   frame_coarse_iterations: 10
   frame_coarse_distance: 0.2
   frame_coarse_points: 0
-  refine_joints: 0
+  refine_joints: 1
   refine_joint_scale: 0.05
   joint_prior: 0.3
   damping: 0.001

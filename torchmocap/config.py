@@ -202,15 +202,21 @@ class ICPConfig:
     weighted by the stride; 0: all of them). The stage makes tracking about 2.5-3x slower (demo:
     2.1-2.6 -> 5.7-7.3 s); 3000 points: 4.4-5.1 s, tuning cells 38.7 -> 40.3 mm with 8 cameras,
     77.0 -> 76.7 mm with 4 (within the cells' scatter)."""
-    refine_joints: int = 0
+    refine_joints: int = 1
     """Passes of functional joint-centre refinement: the joints are re-estimated from the tracked
     segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints).
-    Off by default: on the demo (24 gait frames) it did not reduce the joint error (measured
-    36.3 mm without, 36.1-37.1 mm with one pass)."""
+    Each pass tracks the sequence once more. On the benchmark's tuning cells (6 per camera count
+    and noise, with the fifth landing's silhouettes) one pass took 8 cameras from 28.9 to
+    27.9 mm (clean; every cell improved) and 28.6 to 28.0 mm (noisy), 4 cameras from 55.2 to
+    52.1 mm (clean) and 75.9 to 73.8 mm (noisy); two passes gave 28.4 mm (8 cameras clean).
+    Before that landing (arms lost in some cells) one pass had made them worse."""
     refine_joint_scale: float = 0.05
-    """w_G is multiplied by this in the passes whose poses feed the refinement."""
+    """w_G is multiplied by this in the passes whose poses feed the refinement (tuning cells, 8
+    cameras clean: 0.01 / 0.05 / 0.2 gave 27.7 / 27.9 / 28.1 mm, 0.01 losing the first throw cell
+    by 1.4 mm)."""
     joint_prior: float = 0.3
-    """Weight of the model's joint position in that refinement (fixes what the motion leaves open)."""
+    """Weight of the model's joint position in that refinement (fixes what the motion leaves open).
+    Tuning cells, 8 cameras clean, one pass: 0.1 / 0.3 / 1.0 gave 28.5 / 27.9 / 28.5 mm."""
     damping: float = 1e-3
     """Levenberg damping."""
 
