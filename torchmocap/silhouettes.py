@@ -90,8 +90,9 @@ class SilhouetteParams:
     explains (Horprasert et al., 1999). Brightness changes alone leave it near 0. At 0.06 a
     shaded forearm over a grey floor tile (cd 0.060-0.063, luma difference 0.04) was lost in
     one view, so the hull lost the forearm; against exact masks on the accuracy benchmark's
-    tuning renders (``scripts/silhouette_thresholds.py``) 0.06 -> 0.04 took the missed pixels
-    from 0.73 to 0.32 % of the mask (worst image 4.9 -> 1.3 %) with 1.83 -> 1.93 % extra."""
+    tuning renders (``scripts/silhouette_thresholds.py``, the default clean-up) 0.06 -> 0.04 took
+    the missed pixels from 0.33 to 0.01 % of the mask (worst image 3.24 -> 0.09 %), the extra
+    ones from 0.32 to 0.35 %."""
 
     shadow_min_ratio: float = 0.4
     """α: the darkest brightness ratio a = <F,P>/<P,P> still taken as a shadow."""
