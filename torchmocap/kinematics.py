@@ -36,6 +36,7 @@ from .names import JOINT_SEGMENTS, SEGMENT_INDEX, SEGMENTS
 __all__ = [
     "LOWER_LIMB_JOINTS",
     "JOINT_TYPES",
+    "FLEXION_SIGN",
     "segment_frames",
     "frames_from_points",
     "cardan_yxz",
@@ -61,7 +62,7 @@ LOWER_LIMB_JOINTS: tuple[str, ...] = (
 # joint_angles). b > 0 tilts it towards the subject's right:
 # adduction of a right limb, abduction of a left limb. c > 0 turns the distal anterior axis to
 # the subject's left: internal rotation of a right limb, external of a left limb.
-_FLEXION_SIGN = {
+FLEXION_SIGN = {
     "knee": 1.0,
     "hip": -1.0,
     "ankle": -1.0,  # unused: listed so that "ankle" is a known joint type
@@ -69,8 +70,9 @@ _FLEXION_SIGN = {
     "elbow": -1.0,
     "wrist": -1.0,
 }
+"""Joint type -> sign of the raw Cardan angle a that gives flexion (see the comment above)."""
 _SIDE_SIGN = {"left": -1.0, "right": 1.0}
-JOINT_TYPES: tuple[str, ...] = tuple(_FLEXION_SIGN)
+JOINT_TYPES: tuple[str, ...] = tuple(FLEXION_SIGN)
 
 
 def _as_tensor(x, name: str) -> torch.Tensor:
@@ -207,9 +209,9 @@ def _parse_joint(joint: str, side: str | None) -> tuple[str, str]:
             if side is not None and side.lower() != s:
                 raise TorchmocapError(f"joint_angles: joint {joint!r} contradicts side={side!r}")
             side, j = s, j[len(s) + 1:]
-    if j not in _FLEXION_SIGN:
+    if j not in FLEXION_SIGN:
         raise TorchmocapError(
-            f"joint_angles: unknown joint {joint!r}; expected one of {sorted(_FLEXION_SIGN)}"
+            f"joint_angles: unknown joint {joint!r}; expected one of {sorted(FLEXION_SIGN)}"
         )
     if side is None or side.lower() not in _SIDE_SIGN:
         raise TorchmocapError(f"joint_angles: side must be 'left' or 'right', got {side!r}")
@@ -272,7 +274,7 @@ def joint_angles(
         flex = torch.where(flex <= -math.pi, flex + 2 * math.pi, flex)  # wrap to (-pi, pi]
         out = torch.stack([flex, s * c, s * b], dim=-1)
     else:
-        out = torch.stack([_FLEXION_SIGN[kind] * a, s * b, s * c], dim=-1)
+        out = torch.stack([FLEXION_SIGN[kind] * a, s * b, s * c], dim=-1)
     return torch.rad2deg(out).to(out_dtype)
 
 

@@ -569,7 +569,7 @@ class Pipeline:
         sign (``torchmocap.kinematics``), the distal segment's long rest axis (column Z), the
         bounds ``sin(icp.knee_min_flexion_deg)`` / ``sin(icp.elbow_min_flexion_deg)``, the
         weights. The dot product of the two axes is the sine of the flexion angle."""
-        from .kinematics import _FLEXION_SIGN
+        from .kinematics import FLEXION_SIGN
 
         c = self.config.icp
         if c.limit_weight <= 0:
@@ -577,7 +577,7 @@ class Pipeline:
         si = names.SEGMENT_INDEX
         spec = [("knee", "thigh", "shank", c.knee_min_flexion_deg),
                 ("elbow", "upper_arm", "forearm", c.elbow_min_flexion_deg)]
-        rows = [(si[f"{side}_{p}"], si[f"{side}_{d}"], _FLEXION_SIGN[j], math.sin(math.radians(lo)))
+        rows = [(si[f"{side}_{p}"], si[f"{side}_{d}"], FLEXION_SIGN[j], math.sin(math.radians(lo)))
                 for j, p, d, lo in spec for side in ("left", "right")]
         frames = model.rest_frames.to(self.device, self.dtype)
         pairs = torch.tensor([[p, d] for p, d, _, _ in rows], device=self.device)
