@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmocap.cameras import CameraRig, look_at, ring_rig
+from torchmocap.cameras import look_at, ring_rig
 from torchmocap.errors import CalibrationError, ShapeError
 
 DIST = [[-0.21, 0.06, 0.0012, -0.0021, 0.011], [0.05, -0.01, 0.0, 0.0, 0.0],

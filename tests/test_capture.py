@@ -17,7 +17,7 @@ import torch
 from torchmocap.calibration import write_calibration
 from torchmocap.cameras import CameraRig, ring_rig
 from torchmocap.capture import DEFAULT_IMAGE_FPS, Capture, natural_key, read_mask
-from torchmocap.errors import CalibrationError, CaptureError, TorchmocapError
+from torchmocap.errors import CaptureError, TorchmocapError
 
 W, H = 64, 48
 

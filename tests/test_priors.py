@@ -91,7 +91,7 @@ def test_pipeline_hinges_for_knees_and_elbows():
                     progress=False).hinges(model) is None
     # flex the left elbow by 60 deg about the hinge axis, about the elbow joint: free
     T = torch.eye(4, dtype=F64).repeat(1, S, 1, 1)
-    up, fo = si["left_upper_arm"], si["left_forearm"]
+    fo = si["left_forearm"]
     a = axes[2].to(F64)
     R = roma.rotvec_to_rotmat(math.radians(60) * a)
     T[0, fo, :3, :3] = R
