@@ -38,7 +38,7 @@ body:
   model: null
   select_frames: 5
   sex: null
-  num_points: 3000
+  num_points: 5000
   scale_to_stature: true
   max_scale: 0.08
   min_skin_weight: 0.8

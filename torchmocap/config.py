@@ -87,8 +87,11 @@ class BodyConfig:
     """Number of first valid frames whose hull stature and volume choose the model."""
     sex: Optional[str] = None
     """Restrict selection to 'female' or 'male'."""
-    num_points: int = 3000
-    """Model surface points used by the ICP."""
+    num_points: int = 5000
+    """Model surface points used by the ICP. On the benchmark's tuning cells (fifth landing, with
+    the joint refinement) 3000 -> 5000 took 8 cameras from 27.9 to 27.1 mm (clean; every cell
+    better) and 28.0 to 27.4 mm (noisy), 4 cameras from 52.1 to 53.8 mm (clean) and 73.8 to
+    64.5 mm (noisy); 6000 had been worse before that landing's silhouettes (38.7 -> 39.9 mm)."""
     scale_to_stature: bool = True
     """Scale the selected model uniformly to the hull's stature (the highest hull top over the
     selection frames)."""

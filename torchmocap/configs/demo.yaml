@@ -6,7 +6,7 @@ silhouettes:
 hull:
   voxel_size: 0.01
 body:
-  num_points: 3000
+  num_points: 5000
 icp:
   iterations: 25
   backend: kdtree
