@@ -947,6 +947,12 @@ def solve_pose(
     return PoseSolution(*(x.clone() for x in sol))
 
 
+def _build_nn(opt: ICPOptions, hull: torch.Tensor, lengths: torch.Tensor | None):
+    """The nearest-neighbour backend of ``opt.nn`` built on ``hull`` (B, N, 3)."""
+    kw = {"voxel_size": opt.voxel_size} if opt.nn == "voxel" else {}
+    return make_nn(opt.nn, **kw).build(hull, lengths)
+
+
 def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_normals, hull_normals, joint_weights,
                 pairs, options, nn, anchors, anchor_weights, prior_poses, prior_weight, hinges,
                 limits) -> PoseSolution:
@@ -988,8 +994,7 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
     mn = None if model_normals is None else model_normals.to(device=dev, dtype=f64)
     min_cos = None if opt.max_normal_angle is None else math.cos(opt.max_normal_angle)
     if nn is None:
-        kw = {"voxel_size": opt.voxel_size} if opt.nn == "voxel" else {}
-        nn = make_nn(opt.nn, **kw).build(hull, lengths)
+        nn = _build_nn(opt, hull, lengths)
     cache = _NNCache() if (opt.cache_nn and hasattr(nn, "queryk")) else None
     if anchors is not None:
         check_shape(anchors, [str(B), str(J), "3"], "anchors")
@@ -1530,8 +1535,15 @@ class Tracker:
     def _hull_nn(self, hull, lengths, K: int):
         """The nearest-neighbour backend :func:`solve_pose` would build on a one-frame hull shared
         by K starts, built once for several solves of the frame."""
-        kw = {"voxel_size": self.icp.voxel_size} if self.icp.nn == "voxel" else {}
-        return make_nn(self.icp.nn, **kw).build(hull.expand(K, -1, -1), None if lengths is None else lengths.expand(K))
+        return _build_nn(self.icp, hull.expand(K, -1, -1), None if lengths is None else lengths.expand(K))
+
+    def _coarse(self, hull, lengths, normals, init, iterations, distance, anchors=None, **changes):
+        """The coarse stage from ``init``: joints at least ``first_frame_joint_weight`` (nearly
+        rigid), both matching directions, a ``distance`` gate and no normal test (a wide basin);
+        returns its poses, the start of the regular soft-joint solve."""
+        return self._solve(hull, lengths, normals, init, iterations, True, anchors=anchors,
+                           w_G=max(self.icp.w_G, self.options.first_frame_joint_weight),
+                           max_distance=distance, max_normal_angle=None, **changes).poses
 
     def track(
         self,
@@ -1627,12 +1639,8 @@ class Tracker:
                     # coarse stage from the rough alignment: nearly rigid joints, both matching
                     # directions, a wide distance gate and no normal test (a wide basin); the
                     # regular soft-joint solve then starts from it
-                    init = self._solve(
-                        H1, L, Hn, init, o.first_frame_coarse_iterations, True, anchors=A,
-                        w_G=max(self.icp.w_G, o.first_frame_joint_weight),
-                        max_distance=max(self.icp.max_distance if math.isfinite(self.icp.max_distance) else 0.0, 0.3),
-                        max_normal_angle=None,
-                    ).poses
+                    gate = max(self.icp.max_distance if math.isfinite(self.icp.max_distance) else 0.0, 0.3)
+                    init = self._coarse(H1, L, Hn, init, o.first_frame_coarse_iterations, gate, anchors=A)
                 sol = self._solve(H1, L, Hn, init, o.first_frame_iterations,
                                   self.icp.symmetric or o.first_frame_symmetric, anchors=A)
             else:
@@ -1649,11 +1657,8 @@ class Tracker:
                     Hc, Lc, Hnc, stride = _thin_hull(H1, L, Hn, o.frame_coarse_points)
                     if Hc is H1:  # the coarse and the regular solve search the same hull
                         nn = self._hull_nn(H1, L, K)
-                    init = self._solve(
-                        Hc, Lc, Hnc, init, o.frame_coarse_iterations, True, anchors=A, hull_pair_weight=stride,
-                        w_G=max(self.icp.w_G, o.first_frame_joint_weight),
-                        max_distance=o.frame_coarse_distance, max_normal_angle=None, nn=nn,
-                    ).poses
+                    init = self._coarse(Hc, Lc, Hnc, init, o.frame_coarse_iterations, o.frame_coarse_distance,
+                                        anchors=A, hull_pair_weight=stride, nn=nn)
                 sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, nn=nn, **prior)
             sol = _best_of(sol)
             if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):
