@@ -75,6 +75,7 @@ icp:
   frame_coarse_points: 0
   refine_joints: 1
   refine_joint_scale: 0.05
+  refine_warm_start: false
   joint_prior: 0.3
   damping: 0.001
 output:

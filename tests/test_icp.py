@@ -430,6 +430,11 @@ def test_tracker_starts_from_given_poses_and_restarts():
     rs = Tracker(model.points, model.labels, model.joints,
                  options=TrackerOptions(constant_velocity=False, restart=True)).track(hull, start_poses=start)
     assert heading_err(rs).max() < math.radians(5)
+    # warm_start: every frame from its own start pose alone, the half turn included
+    ws = Tracker(model.points, model.labels, model.joints,
+                 options=TrackerOptions(constant_velocity=False, warm_start=True)).track(hull, start_poses=start)
+    assert heading_err(ws).max() < math.radians(5)
+    assert not any("hypotheses" in w for w in ws.warnings)
     with pytest.raises(ShapeError, match="start_poses"):
         plain.track(hull, start_poses=start[:2])
     with pytest.raises(ShapeError, match="anchor_weights"):

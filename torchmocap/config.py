@@ -217,6 +217,12 @@ class ICPConfig:
     """w_G is multiplied by this in the passes whose poses feed the refinement (tuning cells, 8
     cameras clean: 0.01 / 0.05 / 0.2 gave 27.7 / 27.9 / 28.1 mm, 0.01 losing the first throw cell
     by 1.4 mm)."""
+    refine_warm_start: bool = False
+    """In the passes after the first, start every frame from the previous pass's pose and run
+    only the regular solve (no first-frame alignment, no per-frame coarse stage). On the
+    benchmark's tuning cells: tracking about 1.45x faster and 8 cameras clean 27.1 -> 26.8 mm,
+    but 4 cameras clean worse in 4 of 6 cells (57 throw 76.9 -> 146.3 mm: the real pass keeps
+    what the softer first pass lost), hence off."""
     joint_prior: float = 0.3
     """Weight of the model's joint position in that refinement (fixes what the motion leaves open).
     Tuning cells, 8 cameras clean, one pass: 0.1 / 0.3 / 1.0 gave 28.5 / 27.9 / 28.5 mm."""

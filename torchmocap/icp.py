@@ -1424,6 +1424,12 @@ class TrackerOptions:
     """With per-frame ``start_poses`` given to :meth:`Tracker.track`: solve every frame from
     both the previous pose and that frame's start pose (one batch of 2) and keep the lower cost,
     so that a frame that fell into a wrong minimum is rescued by the next observation."""
+    warm_start: bool = False
+    """With per-frame ``start_poses`` given to :meth:`Tracker.track`: start every frame from its
+    own start pose and run only the regular solve (no first-frame alignment, no coarse stage,
+    no prediction from the previous frames). For a second pass over a sequence that an earlier
+    pass has already tracked (the functional joint refinement), where those poses are closer
+    than any prediction."""
 
     def __post_init__(self) -> None:
         if self.init not in ("centroid", "hypotheses"):
@@ -1621,7 +1627,9 @@ class Tracker:
                 continue
             A = None if anchors is None else (anchors[f:f + 1].to(dev), anchor_weights[f:f + 1].to(dev))
             H1 = hull[f:f + 1]
-            if prev is None:
+            if o.warm_start and start_poses is not None:
+                sol = self._solve(H1, L, Hn, start_poses[f][None], self.icp.max_iterations, anchors=A)
+            elif prev is None:
                 if start_poses is not None:
                     init = start_poses[f][None]
                 else:

@@ -624,9 +624,14 @@ class Pipeline:
                 # a refinement pass lets the segments follow the data more freely, so that their
                 # relative motion shows the subject's joints rather than the model's
                 o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
+            kw = extra
+            if res is not None and self.config.icp.refine_warm_start:
+                # every frame starts from the previous pass's pose: no alignment, no coarse stage
+                kw = {**extra, "start_poses": res.soft_poses}
+                o = replace(o, warm_start=True)
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
                               hinges=self.hinges(model), limits=self.limits(model))
-            res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **extra)
+            res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **kw)
         self.tracked_joints = joints
         self._tic("track", t0)
         return res._replace(warnings=warns + list(res.warnings))
