@@ -273,6 +273,7 @@ def run_cell(cell: Cell, out: Path, repo: Repository, config: Optional[str | Pat
             per_joint_mm={j: v["mean_mm"] for j, v in ev["per_joint"].items()},
             knee_flexion_error_deg=ev.get("knee_flexion_error_deg"),
             knee_adduction_error_deg=ev.get("knee_adduction_error_deg"),
+            **{k: ev.get(k) for k in OFFSET_KEYS},
             frames_evaluated=ev["frames_evaluated"],
             frames_tracked=int(np.asarray(res.valid).sum()),
             warnings=len(res.report.get("warnings", [])),
@@ -357,6 +358,11 @@ def _write_json(path: Path, records: list[dict]) -> None:
     tmp.replace(path)
 
 
+OFFSET_KEYS = ("knee_flexion_offset_deg", "knee_flexion_error_offset_removed_deg",
+               "knee_adduction_offset_deg", "knee_adduction_error_offset_removed_deg")
+"""Each knee's constant angle offset and the error without it (:func:`torchmocap.evaluate.evaluate_arrays`)."""
+
+
 def _pm(d: Optional[dict], fmt: str = "{:.1f}") -> str:
     if not d or d.get("mean") is None:
         return "–"
@@ -368,7 +374,9 @@ def aggregate(records: Sequence[dict]) -> list[dict[str, Any]]:
 
     The joint-centre error is the frame-weighted mean of the cells' means (each cell's mean is
     over its evaluated frames and all joints). Knee errors pool the cells' mean ± SD exactly,
-    with n = 2 knees x evaluated frames per cell (angles are NaN exactly on untracked frames).
+    with n = 2 knees x evaluated frames per cell (angles are NaN exactly on untracked frames);
+    so do the errors with each knee's offset removed. The offsets (one per knee) are the mean
+    over the cells' knees.
     """
     groups: dict[tuple, list[dict]] = {}
     for r in records:
@@ -384,7 +392,12 @@ def aggregate(records: Sequence[dict]) -> list[dict[str, Any]]:
             row["mean_joint_error_mm"] = float((n * je).sum() / n.sum())
             row["frames_tracked"] = int(sum(r["frames_tracked"] for r in ok))
             row["frames"] = int(sum(r["frames"] for r in rs))
-            for key in ("knee_flexion_error_deg", "knee_adduction_error_deg"):
+            for key in ("knee_flexion_offset_deg", "knee_adduction_offset_deg"):
+                v = [r[key] for r in ok if r.get(key) is not None]
+                if v:
+                    row[key] = float(np.mean(v))
+            for key in ("knee_flexion_error_deg", "knee_adduction_error_deg",
+                        "knee_flexion_error_offset_removed_deg", "knee_adduction_error_offset_removed_deg"):
                 st = [(2 * r["frames_evaluated"], r[key]["mean"], r[key]["sd"]) for r in ok if r.get(key)]
                 if st:
                     k = np.array([s[0] for s in st], float)
@@ -447,6 +460,16 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
              f"≈{PAPER['joint_error_mm']:.0f} | "
              f"{PAPER['knee_flexion_deg'][0]} ± {PAPER['knee_flexion_deg'][1]} | "
              f"{PAPER['knee_adduction_deg'][0]} ± {PAPER['knee_adduction_deg'][1]} | – |")
+    L += ["", "### Knee angles: each knee's constant offset, and the error without it", "",
+          "A constant offset per knee is what a different anatomical axis gives: the subject's thigh and "
+          "shank axes run through its own (displaced) hip, knee and ankle centres, the tracked model's "
+          "through the model's. The error left without it is the shape of the curve (degrees).", "",
+          "| split | cameras | noise | joints | flexion offset | flexion without it | "
+          "ab/adduction offset | ab/adduction without it |", "|---|---|---|---|---|---|---|---|"]
+    for a in aggregate(records):
+        L.append(f"| {a['split']} | {a['cameras']} | {a['noise']} | {a['joints']} | "
+                 f"{num(a.get('knee_flexion_offset_deg'))} | {_pm(a.get('knee_flexion_error_offset_removed_deg'))} | "
+                 f"{num(a.get('knee_adduction_offset_deg'))} | {_pm(a.get('knee_adduction_error_offset_removed_deg'))} |")
     L += ["", "## Cells", "",
           "| split | subject | motion | cameras | noise | joints | joint error (mm) | knee flexion (°) | "
           "knee ab/adduction (°) | tracked | model used | time (s) |",

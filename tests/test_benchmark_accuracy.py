@@ -89,14 +89,18 @@ class TestRepositoryWithout:
 class TestAggregate:
     def test_pooled_mean_sd_match_the_concatenated_samples(self, bench):
         rng = np.random.default_rng(0)
-        recs, flex = [], []
-        for T, loc in ((10, 2.0), (25, 5.0)):
+        recs, flex, rest = [], [], []
+        for T, loc, off in ((10, 2.0, 1.5), (25, 5.0, 4.0)):
             e = np.abs(rng.normal(loc, 1.0, 2 * T))  # both knees x T frames
+            r = np.abs(rng.normal(0.5 * loc, 1.0, 2 * T))
             flex.append(e)
+            rest.append(r)
             recs.append({"split": "tuning", "cameras": 8, "noise": "clean", "joints": "soft", "status": "ok",
                          "frames": T, "frames_evaluated": T, "frames_tracked": T,
                          "mean_joint_error_mm": float(loc * 10),
-                         "knee_flexion_error_deg": {"mean": float(e.mean()), "sd": float(e.std())}})
+                         "knee_flexion_error_deg": {"mean": float(e.mean()), "sd": float(e.std())},
+                         "knee_flexion_offset_deg": off,
+                         "knee_flexion_error_offset_removed_deg": {"mean": float(r.mean()), "sd": float(r.std())}})
         recs.append({"split": "tuning", "cameras": 8, "noise": "clean", "joints": "soft", "status": "failed",
                      "frames": 5})
         (row,) = bench.aggregate(recs)
@@ -105,7 +109,11 @@ class TestAggregate:
         assert row["knee_flexion_error_deg"]["mean"] == pytest.approx(allf.mean(), rel=1e-12)
         assert row["knee_flexion_error_deg"]["sd"] == pytest.approx(allf.std(), rel=1e-12)
         assert row["mean_joint_error_mm"] == pytest.approx((10 * 20 + 25 * 50) / 35)
-        assert "knee_adduction_error_deg" not in row
+        allr = np.concatenate(rest)
+        assert row["knee_flexion_error_offset_removed_deg"]["mean"] == pytest.approx(allr.mean(), rel=1e-12)
+        assert row["knee_flexion_error_offset_removed_deg"]["sd"] == pytest.approx(allr.std(), rel=1e-12)
+        assert row["knee_flexion_offset_deg"] == pytest.approx(0.5 * (1.5 + 4.0))  # one per cell's knees
+        assert "knee_adduction_error_deg" not in row and "knee_adduction_offset_deg" not in row
 
 
 @pytest.mark.slow

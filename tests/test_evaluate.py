@@ -142,6 +142,15 @@ def test_knee_angle_error_mean_and_sd():
     pooled = np.abs(np.concatenate([e_l, e_r]))
     assert ev["knee_adduction_error_deg"]["mean"] == pytest.approx(pooled.mean(), abs=1e-9)
     assert ev["knee_adduction_error_deg"]["sd"] == pytest.approx(pooled.std(), abs=1e-9)
+    # split into each knee's constant offset and the rest: flexion offsets 2 and 0 (the alternating
+    # ±4 averages to 0 over an even T), and without them T zeros and T fours -> mean 2, SD 2
+    assert ev["knee_flexion_offset_deg"] == pytest.approx(1.0, abs=1e-9)
+    assert ev["knee_flexion_error_offset_removed_deg"]["mean"] == pytest.approx(2.0, abs=1e-9)
+    assert ev["knee_flexion_error_offset_removed_deg"]["sd"] == pytest.approx(2.0, abs=1e-9)
+    assert ev["knee_adduction_offset_deg"] == pytest.approx(0.5 * (abs(e_l.mean()) + abs(e_r.mean())), abs=1e-9)
+    rest = np.abs(np.concatenate([e_l - e_l.mean(), e_r - e_r.mean()]))
+    assert ev["knee_adduction_error_offset_removed_deg"]["mean"] == pytest.approx(rest.mean(), abs=1e-9)
+    assert ev["knee_adduction_error_offset_removed_deg"]["sd"] == pytest.approx(rest.std(), abs=1e-9)
     hip = ev["angles"]["left_hip"]["flexion"]
     assert hip["bias_deg"] == pytest.approx(3.0, abs=1e-9)
     assert hip["mae_deg"] == pytest.approx(3.0, abs=1e-9)

@@ -9,6 +9,10 @@ Metrics (frames where both run and truth are finite):
     - per-joint mean and RMS 3D joint-centre error (mm), and their mean over joints;
     - knee flexion and ab/adduction error as mean ± SD of the absolute per-frame error (degrees),
       pooled over both knees, the way the seed paper reports them;
+    - the same split in two: each knee's constant offset (its mean signed error; reported as the
+      mean of the two knees' absolute offsets) and mean ± SD of the absolute error left once that
+      offset is removed. An offset is what a different anatomical axis definition gives (e.g. a
+      thigh axis through a hip joint centre placed elsewhere); the rest is the curve's shape;
     - per joint and angle: bias, range-of-motion error and the coefficient of multiple correlation
       (CMC, Kadaba et al. 1989, between the two curves).
 """
@@ -73,8 +77,11 @@ def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray],
 
     Returns:
         a JSON-able dict: ``per_joint`` (mean/RMS mm), ``mean_joint_error_mm``,
-        ``knee_flexion_error_deg``/``knee_adduction_error_deg`` (mean, sd), ``angles`` per joint
-        and component (bias, mae, rom error, cmc) and a Markdown-ready ``table``.
+        ``knee_flexion_error_deg``/``knee_adduction_error_deg`` (mean, sd),
+        ``knee_flexion_offset_deg``/``knee_adduction_offset_deg`` (mean of the knees' absolute
+        offsets), ``knee_flexion_error_offset_removed_deg``/``knee_adduction_error_offset_removed_deg``
+        (mean, sd), ``angles`` per joint and component (bias, mae, rom error, cmc) and a
+        Markdown-ready ``table``.
     """
     T = joint_centers.shape[0]
     frames = np.arange(T) if frames is None else np.asarray(frames)
@@ -115,12 +122,15 @@ def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray],
                                       "sd_abs_deg": float(np.abs(d[ok]).std()),
                                       "rom_error_deg": float(rom_a - rom_b), "cmc": cmc(a[:, k], b[:, k])}
                 if j.endswith("knee") and k in knee:
-                    knee[k].append(np.abs(d[ok]))
+                    knee[k].append(d[ok])
         out["angles"] = per_angle
-        for k, key in ((0, "knee_flexion_error_deg"), (1, "knee_adduction_error_deg")):
+        for k, comp in ((0, "flexion"), (1, "adduction")):
             if knee[k]:
-                e = np.concatenate(knee[k])
-                out[key] = {"mean": float(e.mean()), "sd": float(e.std())}
+                e = np.abs(np.concatenate(knee[k]))
+                out[f"knee_{comp}_error_deg"] = {"mean": float(e.mean()), "sd": float(e.std())}
+                out[f"knee_{comp}_offset_deg"] = float(np.mean([abs(d.mean()) for d in knee[k]]))
+                r = np.abs(np.concatenate([d - d.mean() for d in knee[k]]))
+                out[f"knee_{comp}_error_offset_removed_deg"] = {"mean": float(r.mean()), "sd": float(r.std())}
         for j, comps in per_angle.items():
             for comp, v in comps.items():
                 table.append({"joint": f"{j} {comp}", "mean (mm)": float("nan"), "RMS (mm)": float("nan"),
@@ -160,9 +170,13 @@ def cli_evaluate(run: str, truth: str, out: str | None = None) -> int:
         plot_knee_angles(od / "knee_flexion_vs_truth.png", times, angles, {k: v[f] for k, v in tr["angles"].items()})
     md = ["# Evaluation", "", f"run: `{run_p}`, truth: `{truth}`", "",
           f"mean joint-centre error: **{ev['mean_joint_error_mm']:.1f} mm** over {ev['frames_evaluated']} frames", ""]
-    for k in ("knee_flexion_error_deg", "knee_adduction_error_deg"):
+    for comp in ("flexion", "adduction"):
+        k = f"knee_{comp}_error_deg"
         if k in ev:
-            md.append(f"- {k.replace('_', ' ')}: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}")
+            r = ev[f"knee_{comp}_error_offset_removed_deg"]
+            md.append(f"- knee {comp} error: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}° (each knee's constant "
+                      f"offset: {ev[f'knee_{comp}_offset_deg']:.2f}° on average; without it "
+                      f"{r['mean']:.2f} ± {r['sd']:.2f}°)")
     md += ["", markdown_table(ev["table"], floatfmt="{:.2f}"), "", "![errors](joint_errors.png)", ""]
     if (od / "knee_flexion_vs_truth.png").exists():
         md.append("![knee](knee_flexion_vs_truth.png)")
