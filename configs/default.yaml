@@ -75,6 +75,8 @@ icp:
   frame_coarse_points: 0
   refine_joints: 1
   refine_joint_scale: 0.05
+  silhouette_weight: 2.0
+  silhouette_rays: 400
   refine_warm_start: false
   joint_prior: 0.3
   damping: 0.001

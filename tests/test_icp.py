@@ -251,6 +251,43 @@ def test_tracking_a_carved_hull_with_a_different_model():
     assert res.valid.all() and err.mean() < 0.01
 
 
+def test_contour_rays_pull_the_arms_out_of_a_four_camera_hull():
+    """With 4 cameras the carved hull has phantom volume beside the trunk that the arms can sink
+    into; the silhouette contour rays (each must graze the model, :mod:`torchmocap.contours`)
+    tell the body from it. The walking ellipsoid body of the 8-camera test, carved from 4
+    ray-cast views; truth: its posed joints."""
+    from torchmocap.cameras import ring_rig
+    from torchmocap.contours import contour_rays
+    from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, surface_points
+    from torchmocap.names import JOINT_INDEX
+
+    T = 8
+    truth_body = procedural_body(6000, seed=1)
+    R, root = _walking(T)
+    truth = forward_kinematics(R, root, truth_body.joints)
+    rig = ring_rig(4, radius=3.5, height=1.5, size=(320, 240))
+    masks = _ray_cast_masks(truth, rig)
+    grid = VoxelGrid.from_bounds([-1.2, -1.2, 0.0], [1.2, 1.2, 2.0], 0.01)
+    sp = surface_points(carve_coarse_to_fine(masks, rig.to(dtype=torch.float32), grid, min_views=4),
+                        max_points=15000, dtype=F64)
+    model = procedural_body(3000, seed=2, scale=1.02)
+    gt = joint_predictions(truth, truth_body.joints)[0]
+    err = {}
+    for w in (0.0, 3.0):
+        icp = ICPOptions(max_distance=0.10, max_normal_angle=math.radians(45), ray_weight=w)
+        res = Tracker(model.points, model.labels, model.joints, normals=model.normals,
+                      options=TrackerOptions(icp=icp)).track(
+            sp.points, sp.lengths, sp.normals, rays=contour_rays(masks, rig, 100) if w else None)
+        assert res.valid.all()
+        err[w] = (res.joint_centers - gt).norm(dim=-1)
+        print(f"ray weight {w}: joint-centre error mean {err[w].mean() * 1000:.1f} mm, right arm "
+              f"{[round(float(err[w][:, JOINT_INDEX[j]].mean()) * 1000) for j in ('right_elbow', 'right_wrist')]} mm")
+    arm = [JOINT_INDEX[j] for j in ("right_elbow", "right_wrist")]
+    assert err[0.0][:, arm].mean() > 0.03  # the plain hull fit leaves the right arm 4-5 cm off
+    assert err[3.0][:, arm].mean() < 0.5 * err[0.0][:, arm].mean()
+    assert err[3.0].mean() < 0.75 * err[0.0].mean() and err[3.0].mean() < 0.015
+
+
 def test_hard_joint_mode_holds_joints():
     T = 4
     hull, _ = _walk_data(T, n_hull=3000)
@@ -573,3 +610,4 @@ def test_cuda_matches_cpu():
     gpu = solve_pose(body.points.to(dev), body.labels.to(dev), body.joints.to(dev), hull.to(dev), init_poses=init.to(dev), options=opt)
     assert gpu.poses.device.type == "cuda"
     torch.testing.assert_close(gpu.poses.cpu(), cpu.poses, atol=1e-6, rtol=0)
+

@@ -217,6 +217,18 @@ class ICPConfig:
     """w_G is multiplied by this in the passes whose poses feed the refinement (tuning cells, 8
     cameras clean: 0.01 / 0.05 / 0.2 gave 27.7 / 27.9 / 28.1 mm, 0.01 losing the first throw cell
     by 1.4 mm)."""
+    silhouette_weight: float = 2.0
+    """Weight of each silhouette contour ray's pair (:mod:`torchmocap.contours`: the ray through
+    a contour pixel must graze the model; in units of one point pair; 0: off), in the real
+    tracking pass (not the refinement pass). The rays come from the carve's full-resolution
+    masks; those that miss the hull by more than two voxels are dropped; the coarse stages do
+    not use them. Chosen on the benchmark's tuning cells (6 per row, weight 2): 8 cameras clean
+    27.1 -> 26.1 mm, 4 cameras clean 53.8 -> 44.5 (with the rays in the coarse stages too:
+    25.9 and 49.7; noisy, so: 8 cameras 27.4 -> 26.4, 4 cameras 64.5 -> 46.9). An earlier
+    variant from the down-sampled masks: weights 1 / 2 / 5 gave 48.2 / 47.1 / 47.2 mm on
+    subject 57's three 4-camera clean cells, 58.9 without."""
+    silhouette_rays: int = 400
+    """Contour rays per frame with ``silhouette_weight``, shared evenly by the cameras."""
     refine_warm_start: bool = False
     """In the passes after the first, start every frame from the previous pass's pose and run
     only the regular solve (no first-frame alignment, no per-frame coarse stage). On the

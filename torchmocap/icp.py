@@ -134,6 +134,12 @@ class ICPOptions:
     """Converged when the largest step component (rad or m) falls below this."""
     ftol: float = 1e-10
     """... or when the relative decrease of F falls below this."""
+    ray_weight: float = 1.0
+    """With ``rays`` given to :func:`solve_pose`: weight of each contour-ray pair
+    (:func:`torchmocap.contours.ray_correspondences`), in units of one point pair."""
+    ray_min_cos: float = 0.5
+    """A ray's model point must have its normal within ``acos`` of this of the ray's outward
+    direction."""
     cache_nn: bool = True
     """Re-query a model point's neighbour only when it may have changed: with exact backends
     (kdtree, brute) the three nearest hull points are kept; the nearer of the first two
@@ -900,6 +906,7 @@ def solve_pose(
     prior_weight: float = 0.0,
     hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     limits: tuple[torch.Tensor, ...] | None = None,
+    rays=None,
 ) -> PoseSolution:
     """Fit the articulated model to B hull point sets (batched soft-joint articulated ICP).
 
@@ -934,6 +941,10 @@ def solve_pose(
             axes b (L, 3), bounds c (L,), weights w (L,))``, axes in rest coordinates, optional:
             adds ``sum_l w_l max(0, c_l - (R_p a_l) . (R_d b_l))^2`` to F
             (:func:`torchmocap.priors.limit_cost`; e.g. a knee that must not over-extend).
+        rays: :class:`torchmocap.contours.ContourRays` with batch B, optional (needs
+            ``model_normals``): every ray is paired with the posed model point that grazes it
+            (:func:`torchmocap.contours.ray_correspondences`, gated at ``options.max_distance``),
+            weighted ``options.ray_weight``; these pairs join the point term.
 
     Returns:
         :class:`PoseSolution`; poses in ``points.dtype`` on ``hull.device``.
@@ -955,7 +966,7 @@ def _build_nn(opt: ICPOptions, hull: torch.Tensor, lengths: torch.Tensor | None)
 
 def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_normals, hull_normals, joint_weights,
                 pairs, options, nn, anchors, anchor_weights, prior_poses, prior_weight, hinges,
-                limits) -> PoseSolution:
+                limits, rays) -> PoseSolution:
     """:func:`solve_pose` (its body, run in inference mode)."""
     opt = options or ICPOptions()
     check_shape(hull, ["B", "N", "3"], "hull")
@@ -1027,6 +1038,14 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
         check_shape(limits[4], [nl], "limits weights")
         limits = (l_pairs.to(dev).long(), *(x.to(device=dev, dtype=f64) for x in limits[1:]))
 
+    use_rays = rays is not None and opt.ray_weight > 0
+    if use_rays:
+        from .contours import ray_correspondences
+
+        if mn is None:
+            raise ShapeError("rays: need model_normals (a ray pairs with a model point whose normal faces across it)")
+        check_shape(rays.dirs, [str(B), "R", "3"], "rays.dirs")
+
     def prior_residual(p):
         return roma.rotmat_to_rotvec(p[..., :3, :3] @ prior_R.transpose(-1, -2))  # (B, S, 3)
 
@@ -1072,6 +1091,12 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
         if opt.symmetric and opt.hull_pair_weight != 1.0:
             w = torch.cat([w[:, :M], w[:, M:] * opt.hull_pair_weight], 1)
         corr = Correspondences(corr.src, corr.tgt.to(f64), w, corr.dist)
+        if use_rays:
+            rc = ray_correspondences(Y[:, :, m.s_posed].transpose(1, 2), normals, rays,
+                                     opt.max_distance, opt.ray_min_cos)
+            corr = Correspondences(torch.cat([corr.src, rc.src], 1), torch.cat([corr.tgt, rc.tgt.to(f64)], 1),
+                                   torch.cat([corr.weight, rc.weight.to(f64) * opt.ray_weight], 1),
+                                   torch.cat([corr.dist, rc.dist.to(corr.dist.dtype)], 1))
         return Y, corr, corr.tgt.transpose(1, 2)
 
     lam = torch.full((B,), float(opt.damping), dtype=f64, device=dev)
@@ -1521,7 +1546,7 @@ class Tracker:
         self.icp = icp
 
     def _solve(self, hull, lengths, normals, init, iterations, symmetric=None, anchors=None,
-               prior_poses=None, prior_weight=0.0, nn=None, **changes):
+               prior_poses=None, prior_weight=0.0, nn=None, rays=None, **changes):
         """One :func:`solve_pose` with the tracker's model (and hinges) and changed options; a
         one-frame hull (and its lengths, normals, anchors) is shared by the K starts of ``init``;
         ``nn``: a backend already built on it (:meth:`_hull_nn`), optional."""
@@ -1530,12 +1555,15 @@ class Tracker:
             opt = replace(opt, symmetric=symmetric)
         K = init.shape[0]
         y, w = (None, None) if anchors is None else (anchors[0].expand(K, -1, -1), anchors[1].expand(K, -1))
+        if rays is not None:
+            rays = type(rays)(*(x.expand(K, *x.shape[1:]) for x in rays))
         return solve_pose(
             self.points, self.labels, self.joints, hull.expand(K, -1, -1),
             None if lengths is None else lengths.expand(K), init,
             model_normals=self.normals, hull_normals=None if normals is None else normals.expand(K, -1, -1),
             joint_weights=self.joint_weights, options=opt, anchors=y, anchor_weights=w,
             prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges, limits=self.limits, nn=nn,
+            rays=rays,
         )
 
     def _hull_nn(self, hull, lengths, K: int):
@@ -1560,6 +1588,7 @@ class Tracker:
         start_poses: torch.Tensor | None = None,
         anchors: torch.Tensor | None = None,
         anchor_weights: torch.Tensor | None = None,
+        rays=None,
     ) -> TrackResult:
         """Fit every frame of a sequence.
 
@@ -1576,6 +1605,11 @@ class Tracker:
             anchors: (T, J, 3) observed joint positions per frame, optional (the anchor term
                 of :func:`solve_pose`).
             anchor_weights: (T, J) their weights (0: not observed); required with ``anchors``.
+            rays: :class:`torchmocap.contours.ContourRays` of the T frames' silhouette
+                contours, optional: a frame's regular solve (not the coarse stages) also pairs
+                its rays with the model points that graze them (``rays`` of
+                :func:`solve_pose`; needs ``normals``). On the benchmark's 4-camera clean
+                tuning cells the rays in the coarse stages too gave 49.7 mm, without 44.5.
 
         Returns:
             :class:`TrackResult`.
@@ -1627,8 +1661,9 @@ class Tracker:
                 continue
             A = None if anchors is None else (anchors[f:f + 1].to(dev), anchor_weights[f:f + 1].to(dev))
             H1 = hull[f:f + 1]
+            rf = None if rays is None else rays.frame(f)
             if o.warm_start and start_poses is not None:
-                sol = self._solve(H1, L, Hn, start_poses[f][None], self.icp.max_iterations, anchors=A)
+                sol = self._solve(H1, L, Hn, start_poses[f][None], self.icp.max_iterations, anchors=A, rays=rf)
             elif prev is None:
                 if start_poses is not None:
                     init = start_poses[f][None]
@@ -1650,7 +1685,7 @@ class Tracker:
                     gate = max(self.icp.max_distance if math.isfinite(self.icp.max_distance) else 0.0, 0.3)
                     init = self._coarse(H1, L, Hn, init, o.first_frame_coarse_iterations, gate, anchors=A)
                 sol = self._solve(H1, L, Hn, init, o.first_frame_iterations,
-                                  self.icp.symmetric or o.first_frame_symmetric, anchors=A)
+                                  self.icp.symmetric or o.first_frame_symmetric, anchors=A, rays=rf)
             else:
                 init = prev[None]
                 if o.constant_velocity and prev2 is not None:
@@ -1667,7 +1702,7 @@ class Tracker:
                         nn = self._hull_nn(H1, L, K)
                     init = self._coarse(Hc, Lc, Hnc, init, o.frame_coarse_iterations, o.frame_coarse_distance,
                                         anchors=A, hull_pair_weight=stride, nn=nn)
-                sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, nn=nn, **prior)
+                sol = self._solve(H1, L, Hn, init, self.icp.max_iterations, anchors=A, nn=nn, rays=rf, **prior)
             sol = _best_of(sol)
             if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):
                 warnings.append(f"frame {f}: the fit diverged; previous pose kept")

@@ -50,6 +50,9 @@ class HullSequence:
         warnings: one line per problem.
         landmarks: (pixels (T, C, 33, 2), visibility (T, C, 33)) BlazePose landmarks per frame
             and camera, when the silhouettes came from the MediaPipe segmenter; else None.
+        rays: :class:`~torchmocap.contours.ContourRays` of the silhouettes' contours (full
+            resolution, only those that graze the hull), with ``icp.silhouette_weight`` > 0;
+            else None.
     """
 
     points: torch.Tensor
@@ -66,6 +69,7 @@ class HullSequence:
     frames: np.ndarray
     warnings: list[str] = field(default_factory=list)
     landmarks: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+    rays: Optional[Any] = None
 
 
 @dataclass
@@ -376,7 +380,12 @@ class Pipeline:
         self._tic("silhouettes", t0)
         self.last_grid = grid
         rig = capture.rig
-        pts, nrm, lens, stats, small, small_sizes = [], [], [], [], [], None
+        pts, nrm, lens, stats, small, small_sizes, rays = [], [], [], [], [], None, []
+        ic = self.config.icp
+        if ic.silhouette_weight > 0:
+            from .contours import contour_rays, rays_near_hull
+
+            ray_rig = rig.to(self.device, self.dtype)
         bs = self.config.batch_size
         bar = self._bar(len(indices), "silhouettes + hull")
         for s in range(0, len(indices), bs):
@@ -391,6 +400,11 @@ class Pipeline:
                 # boundary-voxel centres lie on average half a voxel inside the carved surface
                 sp = sp._replace(points=sp.points + sp.normals * (self.config.hull.surface_offset * grid.voxel_size))
             st = hull_stats(carved, dtype=self.dtype)
+            if ic.silhouette_weight > 0:
+                # contour rays at the carve's resolution; a ray that misses the hull came from
+                # something only its camera saw (a shadow, a segmentation error)
+                r = contour_rays(masks.to(self.device), ray_rig, max(1, ic.silhouette_rays // len(rig)))
+                rays.append(rays_near_hull(r, sp.points, sp.lengths, 2 * grid.voxel_size))
             self._tic("hull", t0)
             warnings += carved.warnings
             for b in range(len(idx)):
@@ -418,9 +432,13 @@ class Pipeline:
         if "landmarks" in state:
             lm = [state["landmarks"][int(i)] for i in indices]
             landmarks = (torch.stack([a for a, _ in lm]), torch.stack([b for _, b in lm]))
+        if rays:
+            from .contours import ContourRays
+
+            rays = ContourRays(*(torch.cat(x) for x in zip(*rays)))
         return HullSequence(P, Q, torch.tensor(lens, device=self.device), cat("volume"), cat("top"),
                             cat("center"), cat("bbox_min"), cat("bbox_max"), valid,
-                            torch.cat(small), small_sizes, indices, warnings, landmarks)
+                            torch.cat(small), small_sizes, indices, warnings, landmarks, rays or None)
 
     # ------------------------------------------------------------------ body model
     def select_model(self, hulls: HullSequence):
@@ -483,9 +501,9 @@ class Pipeline:
         from .icp import ICPOptions, TrackerOptions
 
         c = self.config.icp
-        icp = ICPOptions(w_H=c.w_point, w_G=c.w_joint, max_iterations=c.iterations, nn=c.backend,
-                         voxel_size=self.config.hull.voxel_size, max_distance=c.max_distance,
-                         symmetric=c.symmetric, damping=c.damping,
+        icp = ICPOptions(w_H=c.w_point, w_G=c.w_joint, ray_weight=c.silhouette_weight,
+                         max_iterations=c.iterations, nn=c.backend, voxel_size=self.config.hull.voxel_size,
+                         max_distance=c.max_distance, symmetric=c.symmetric, damping=c.damping,
                          max_normal_angle=None if c.max_normal_angle_deg is None else math.radians(c.max_normal_angle_deg))
         return TrackerOptions(icp=icp, init="hypotheses" if c.init == "hypotheses" else "centroid",
                               num_hypotheses=c.heading_hypotheses,
@@ -613,6 +631,7 @@ class Pipeline:
 
         joints = model.joints.to(self.device, self.dtype)
         opts = self.tracker_options()
+
         res = None
         passes = 1 + self.config.icp.refine_joints
         for p in range(passes):
@@ -625,6 +644,10 @@ class Pipeline:
                 # relative motion shows the subject's joints rather than the model's
                 o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
             kw = extra
+            if p == passes - 1 and hulls.rays is not None and self.config.icp.silhouette_weight > 0:
+                # the contour rays in the real pass (in the refinement passes they changed little
+                # and cost as much)
+                kw = {**extra, "rays": hulls.rays}
             if res is not None and self.config.icp.refine_warm_start:
                 # every frame starts from the previous pass's pose: no alignment, no coarse stage
                 kw = {**extra, "start_poses": res.soft_poses}
