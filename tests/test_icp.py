@@ -611,3 +611,47 @@ def test_cuda_matches_cpu():
     assert gpu.poses.device.type == "cuda"
     torch.testing.assert_close(gpu.poses.cpu(), cpu.poses, atol=1e-6, rtol=0)
 
+
+def test_functional_joints_find_a_ball_joint_and_a_hinge_axis():
+    """SCoRE on exact relative motions: a ball joint (the left hip, turned about random axes) is
+    found wherever the model put it; for a hinge (the right knee, turned about one axis) the
+    motion fixes only the two directions across the axis, and the prior keeps the model's value
+    along it."""
+    from torchmocap.icp import functional_joints
+    from torchmocap.names import JOINT_INDEX, JOINT_PAIRS
+
+    g = torch.Generator().manual_seed(4)
+    T = 20
+    q = torch.randn(NUM_JOINTS, 3, generator=g, dtype=F64) * 0.2  # the model's joints
+    true = q.clone()
+    hip, knee = JOINT_INDEX["left_hip"], JOINT_INDEX["right_knee"]
+    true[hip] += torch.tensor([0.02, -0.015, 0.01], dtype=F64)
+    true[knee] += torch.tensor([0.012, 0.02, -0.018], dtype=F64)
+    axis = torch.tensor([0.0, 1.0, 0.0], dtype=F64)  # the knee's hinge axis
+    poses = torch.eye(4, dtype=F64).repeat(T, S, 1, 1)
+    ball = roma.rotvec_to_rotmat(torch.randn(T, 3, generator=g, dtype=F64) * 0.4)
+    hinge = roma.rotvec_to_rotmat(axis * torch.linspace(0.0, 1.2, T, dtype=F64)[:, None])
+    from torchmocap.names import SEGMENT_PARENT
+
+    def subtree(s):
+        return [s] + [c for c in range(S) if SEGMENT_PARENT[c] == s for c in subtree(c)]
+
+    for j, R in ((hip, ball), (knee, hinge)):
+        # the distal segment and everything below it turn about the true joint
+        Tj = torch.eye(4, dtype=F64).repeat(T, 1, 1)
+        Tj[:, :3, :3] = R
+        Tj[:, :3, 3] = true[j] - (R @ true[j][:, None])[..., 0]
+        for s in subtree(JOINT_PAIRS[j][1]):
+            poses[:, s] = Tj @ poses[:, s]
+    est = functional_joints(poses, q, prior_weight=1e-4)
+    torch.testing.assert_close(est[hip], true[hip], atol=1e-5, rtol=0)
+    across = torch.eye(3, dtype=F64) - axis[:, None] * axis[None, :]
+    torch.testing.assert_close(across @ est[knee], across @ true[knee], atol=1e-5, rtol=0)
+    torch.testing.assert_close(est[knee] @ axis, q[knee] @ axis, atol=1e-5, rtol=0)
+    # joints that do not move keep the model's position; a strong prior keeps all of them
+    still = [j for j in range(NUM_JOINTS) if j not in (hip, knee)]
+    torch.testing.assert_close(est[still], q[still], atol=1e-7, rtol=0)
+    strong = functional_joints(poses, q, prior_weight=100.0)
+    assert (strong - q).norm(dim=-1).max() < 1e-3
+    # one frame: nothing to learn from
+    torch.testing.assert_close(functional_joints(poses[:1], q), q)
