@@ -224,23 +224,30 @@ def _ray_cast_masks(poses: torch.Tensor, rig) -> torch.Tensor:
     return out.reshape(poses.shape[0], len(rig), H, W)
 
 
+def _carved_walk(num_cameras: int, T: int = 8):
+    """The walking ellipsoid body (``procedural_body``, seed 1), ray-cast into a ring of
+    ``num_cameras`` 320x240 cameras and carved (1 cm, coarse-to-fine): truth poses, the body,
+    the rig, the masks and the hull's surface points."""
+    from torchmocap.cameras import ring_rig
+    from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, surface_points
+
+    truth_body = procedural_body(6000, seed=1)
+    R, root = _walking(T)
+    truth = forward_kinematics(R, root, truth_body.joints)
+    rig = ring_rig(num_cameras, radius=3.5, height=1.5, size=(320, 240))
+    masks = _ray_cast_masks(truth, rig)
+    grid = VoxelGrid.from_bounds([-1.2, -1.2, 0.0], [1.2, 1.2, 2.0], 0.01)
+    sp = surface_points(carve_coarse_to_fine(masks, rig.to(dtype=torch.float32), grid, min_views=num_cameras),
+                        max_points=15000, dtype=F64)
+    return truth, truth_body, rig, masks, sp
+
+
 def test_tracking_a_carved_hull_with_a_different_model():
     """Issue 5's tracking test: the hull carved (1 cm, coarse-to-fine) from 8 ray-cast views of a
     walking ellipsoid body, tracked with a different model (another surface sample, 2 % larger)
     and the pipeline's pair rejection (10 cm, 45° normals). The repository's anny bodies are
     tracked in the accuracy benchmark (issue 7), where the subject's own chain dominates."""
-    from torchmocap.cameras import ring_rig
-    from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, surface_points
-
-    T = 8
-    truth_body = procedural_body(6000, seed=1)
-    R, root = _walking(T)
-    truth = forward_kinematics(R, root, truth_body.joints)
-    rig = ring_rig(8, radius=3.5, height=1.5, size=(320, 240))
-    masks = _ray_cast_masks(truth, rig)
-    grid = VoxelGrid.from_bounds([-1.2, -1.2, 0.0], [1.2, 1.2, 2.0], 0.01)
-    sp = surface_points(carve_coarse_to_fine(masks, rig.to(dtype=torch.float32), grid, min_views=8),
-                        max_points=15000, dtype=F64)
+    truth, truth_body, _, _, sp = _carved_walk(8)
     model = procedural_body(3000, seed=2, scale=1.02)
     icp = ICPOptions(max_distance=0.10, max_normal_angle=math.radians(45))
     res = Tracker(model.points, model.labels, model.joints, normals=model.normals,
@@ -256,20 +263,10 @@ def test_contour_rays_pull_the_arms_out_of_a_four_camera_hull():
     into; the silhouette contour rays (each must graze the model, :mod:`torchmocap.contours`)
     tell the body from it. The walking ellipsoid body of the 8-camera test, carved from 4
     ray-cast views; truth: its posed joints."""
-    from torchmocap.cameras import ring_rig
     from torchmocap.contours import contour_rays
-    from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, surface_points
     from torchmocap.names import JOINT_INDEX
 
-    T = 8
-    truth_body = procedural_body(6000, seed=1)
-    R, root = _walking(T)
-    truth = forward_kinematics(R, root, truth_body.joints)
-    rig = ring_rig(4, radius=3.5, height=1.5, size=(320, 240))
-    masks = _ray_cast_masks(truth, rig)
-    grid = VoxelGrid.from_bounds([-1.2, -1.2, 0.0], [1.2, 1.2, 2.0], 0.01)
-    sp = surface_points(carve_coarse_to_fine(masks, rig.to(dtype=torch.float32), grid, min_views=4),
-                        max_points=15000, dtype=F64)
+    truth, truth_body, rig, masks, sp = _carved_walk(4)
     model = procedural_body(3000, seed=2, scale=1.02)
     gt = joint_predictions(truth, truth_body.joints)[0]
     err = {}
