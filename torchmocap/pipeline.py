@@ -631,7 +631,6 @@ class Pipeline:
 
         joints = model.joints.to(self.device, self.dtype)
         opts = self.tracker_options()
-
         res = None
         passes = 1 + self.config.icp.refine_joints
         for p in range(passes):
@@ -650,7 +649,7 @@ class Pipeline:
                 kw = {**extra, "rays": hulls.rays}
             if res is not None and self.config.icp.refine_warm_start:
                 # every frame starts from the previous pass's pose: no alignment, no coarse stage
-                kw = {**extra, "start_poses": res.soft_poses}
+                kw = {**kw, "start_poses": res.soft_poses}
                 o = replace(o, warm_start=True)
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
                               hinges=self.hinges(model), limits=self.limits(model))
