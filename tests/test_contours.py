@@ -159,3 +159,21 @@ def test_contour_pixels_match_a_plain_reference():
         got = rays.dirs[0, rays.camera[0] == c]
         assert got.shape == d[0].shape
         torch.testing.assert_close(got, d[0])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    rig = ring_rig(4, radius=3.0, height=1.0, target_height=1.0, size=(160, 120))
+    centre = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    masks = _sphere_masks(rig, centre, 0.3)
+    cpu = contour_rays(masks, rig, 32)
+    gpu = contour_rays(masks.cuda(), rig.to("cuda"), 32)
+    for a, b in zip(cpu, gpu):
+        torch.testing.assert_close(b.cpu(), a)
+    g = torch.Generator().manual_seed(0)
+    n = torch.nn.functional.normalize(torch.randn(1, 5000, 3, generator=g, dtype=F64), dim=-1)
+    pts = centre + 0.3 * n
+    c_cpu = ray_correspondences(pts, n, cpu, 0.05)
+    c_gpu = ray_correspondences(pts.cuda(), n.cuda(), gpu, 0.05)
+    torch.testing.assert_close(c_gpu.tgt.cpu(), c_cpu.tgt, atol=1e-6, rtol=0)
+    torch.testing.assert_close(c_gpu.weight.cpu(), c_cpu.weight)
