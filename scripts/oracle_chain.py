@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     from torchmocap.errors import TorchmocapError
     from torchmocap.io.csv import read_joint_centers_csv
     from torchmocap.pipeline import Pipeline
-    from torchmocap.synth import _copy_model, _pseudo_landmarks
+    from torchmocap.synth import copy_model, pseudo_landmarks
     from torchmocap.utils import torch_threads
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -69,9 +69,9 @@ def main(argv=None) -> int:
         src = p.repository.model(args.source)
         true_joints = torch.tensor([subject["rest_joints"][j] for j in names.JOINTS], dtype=torch.float64)
         true_joints = true_joints.to(src.joints)
-        lm = {k: v[None] for k, v in _pseudo_landmarks(src).items()}
+        lm = {k: v[None] for k, v in pseudo_landmarks(src).items()}
         frames = anatomical_frames(true_joints[None], lm)[0].to(src.rest_frames)
-        oracle = _copy_model(src, joints=true_joints, rest_frames=frames, name=f"{src.name}+true_chain")
+        oracle = copy_model(src, joints=true_joints, rest_frames=frames, name=f"{src.name}+true_chain")
         off = (src.joints.double() - true_joints.double()).norm(dim=-1) * 1000
         print(f"{cap.name}: subject joints vs source joints: mean {off.mean():.1f} mm")
         print("row".ljust(34) + "mean  " + " ".join(f"{j[:1]}{j.split('_')[-1][:4]:>4}" for j in names.JOINTS))

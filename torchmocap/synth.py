@@ -47,6 +47,8 @@ __all__ = [
     "NoiseOptions",
     "synthesize",
     "subject_with_own_chain",
+    "copy_model",
+    "pseudo_landmarks",
     "subject_from_mesh",
     "mannequin",
     "clothed",
@@ -136,7 +138,9 @@ def _rest_frame_origins(joints: torch.Tensor) -> torch.Tensor:
     return torch.stack(out)
 
 
-def _copy_model(model: ArticulatedModel, **changes) -> ArticulatedModel:
+def copy_model(model: ArticulatedModel, **changes) -> ArticulatedModel:
+    """A new :class:`~torchmocap.body.ArticulatedModel` with the fields of ``model`` and the given
+    ``changes`` (e.g. ``joints=``, ``rest_frames=``, ``vertices=``); keeps ``joint_offsets``."""
     kw = dict(
         vertices=model.vertices, faces=model.faces, labels=model.labels,
         skin_weights=model.skin_weights, joints=model.joints, rest_frames=model.rest_frames,
@@ -149,7 +153,7 @@ def _copy_model(model: ArticulatedModel, **changes) -> ArticulatedModel:
     return new
 
 
-def _pseudo_landmarks(model: ArticulatedModel) -> dict[str, torch.Tensor]:
+def pseudo_landmarks(model: ArticulatedModel) -> dict[str, torch.Tensor]:
     """Distal landmarks implied by a model's head, hand and foot rest frames (their Z axis points
     from the landmark to the joint), at typical distances from the joint."""
     F = model.rest_frames
@@ -195,9 +199,9 @@ def subject_with_own_chain(
     off = torch.randn(model.joints.shape, generator=gen, dtype=torch.float64) * joint_offset_std
     off = off.to(model.joints)
     joints = model.joints + off
-    lm = _pseudo_landmarks(model)
+    lm = pseudo_landmarks(model)
     frames = anatomical_frames(joints[None], {k: v[None] for k, v in lm.items()})[0]
-    new = _copy_model(model, joints=joints, rest_frames=frames.to(model.rest_frames),
+    new = copy_model(model, joints=joints, rest_frames=frames.to(model.rest_frames),
                       name=f"{model.name}+own_chain")
     new.joint_offsets = getattr(model, "joint_offsets", torch.zeros_like(off)) + off
     return new
@@ -209,7 +213,7 @@ def clothed(model: ArticulatedModel, thickness: float) -> ArticulatedModel:
     if thickness == 0:
         return model
     n = render.vertex_normals(model.vertices, model.faces)
-    return _copy_model(model, vertices=model.vertices + thickness * n)
+    return copy_model(model, vertices=model.vertices + thickness * n)
 
 
 def _landmarks(vertices: torch.Tensor, labels: torch.Tensor, joints: torch.Tensor) -> dict[str, torch.Tensor]:
