@@ -52,6 +52,33 @@ class ContourRays(NamedTuple):
         """The rays of frame ``t`` as a batch of one."""
         return ContourRays(*(x[t:t + 1] for x in self))
 
+    def expand(self, B: int) -> "ContourRays":
+        """A batch of one expanded to B (views, no copy), e.g. shared by B starts of a solve."""
+        return ContourRays(*(x.expand(B, *x.shape[1:]) for x in self))
+
+
+class RayGroup(NamedTuple):
+    """One camera's rays of a batch, gathered once for every correspondence search of a solve
+    (:func:`ray_groups`): ``slots`` (r,) their indices in the batch's R, ``origin`` (B, 3),
+    ``dirs`` (B, r, 3) and ``dirs32`` / ``outward32`` (B, r, 3) float32."""
+
+    slots: torch.Tensor
+    origin: torch.Tensor
+    dirs: torch.Tensor
+    dirs32: torch.Tensor
+    outward32: torch.Tensor
+
+
+def ray_groups(rays: ContourRays, dtype: torch.dtype) -> list[RayGroup]:
+    """The rays of a batch grouped by camera (one host sync), in ``dtype`` and float32."""
+    out = []
+    for c in torch.unique(rays.camera[rays.valid]).tolist():
+        sel = (rays.camera == c).any(0).nonzero().flatten()
+        d = rays.dirs[:, sel]
+        out.append(RayGroup(sel, rays.origins[:, sel[0]].to(dtype), d.to(dtype), d.to(torch.float32),
+                            rays.outward[:, sel].to(torch.float32)))
+    return out
+
 
 _NBR = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
 
@@ -179,7 +206,7 @@ def rays_near_hull(rays: ContourRays, hull: torch.Tensor, lengths: torch.Tensor 
 
 def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: ContourRays,
                         max_distance: float = float("inf"), min_cos: float = 0.5,
-                        rim_cos: float = 0.5) -> Correspondences:
+                        rim_cos: float = 0.5, groups: list[RayGroup] | None = None) -> Correspondences:
     """Pair every contour ray with the posed model point that grazes it.
 
     For each ray, among the model points that lie in front of its camera, whose normal is within
@@ -196,6 +223,8 @@ def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: Conto
         max_distance: pairs farther than this (metres) get weight 0.
         min_cos: the outward normal test above.
         rim_cos: the edge-on test above.
+        groups: :func:`ray_groups` of ``rays`` in the points' dtype, when several searches share
+            them (every iteration of a solve); default computed here.
 
     Returns:
         :class:`~torchmocap.correspondence.Correspondences` with P = R pairs (weight 0 on
@@ -211,18 +240,14 @@ def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: Conto
     dist = torch.full((B, R), float("inf"), dtype=dt, device=dev)
     inf = torch.tensor(float("inf"), dtype=f32, device=dev)
     n32 = normals.to(f32)
-    for c in torch.unique(rays.camera[rays.valid]).tolist():
-        sel = (rays.camera == c).any(0).nonzero().flatten()  # this camera's ray slots
-        o = rays.origins[:, sel[0]].to(dt)  # (B, 3): one centre per camera
-        q = (points - o[:, None, :]).to(f32)  # (B, M, 3), centred on the camera
+    for sel, o, d64, d, w in (ray_groups(rays, dt) if groups is None else groups):
+        q = (points - o[:, None, :]).to(f32)  # (B, M, 3), centred on the camera (one per group)
         qq = (q * q).sum(-1)
         rim = (q * n32).sum(-1).abs() < rim_cos * qq.sqrt()  # (B, M) seen edge-on
         cand = rim.any(0).nonzero().flatten()
         if cand.numel() == 0:
             continue
         qc, nc, rc = q[:, cand], n32[:, cand], rim[:, cand]
-        d = rays.dirs[:, sel].to(f32)  # (B, r, 3)
-        w = rays.outward[:, sel].to(f32)
         along = d @ qc.transpose(1, 2)  # (B, r, m)
         d2 = qq[:, cand][:, None, :] - along * along
         ok = (w @ nc.transpose(1, 2) > min_cos) & (along > 0) & rc[:, None, :]
@@ -230,7 +255,6 @@ def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: Conto
         # the chosen pairs again in the points' dtype (float32's |q|^2 - along^2 loses ~1 mm)
         i = cand[k]
         v = torch.gather(points, 1, i[..., None].expand(-1, -1, 3)) - o[:, None, :]
-        d64 = rays.dirs[:, sel].to(dt)
         a = (v * d64).sum(-1, keepdim=True)
         src[:, sel] = i
         tgt[:, sel] = o[:, None, :] + d64 * a

@@ -1040,11 +1040,12 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
 
     use_rays = rays is not None and opt.ray_weight > 0
     if use_rays:
-        from .contours import ray_correspondences
+        from .contours import ray_correspondences, ray_groups
 
         if mn is None:
             raise ShapeError("rays: need model_normals (a ray pairs with a model point whose normal faces across it)")
         check_shape(rays.dirs, [str(B), "R", "3"], "rays.dirs")
+        groups = ray_groups(rays, f64)  # the same for every correspondence search
 
     def prior_residual(p):
         return roma.rotmat_to_rotvec(p[..., :3, :3] @ prior_R.transpose(-1, -2))  # (B, S, 3)
@@ -1093,7 +1094,7 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
         corr = Correspondences(corr.src, corr.tgt.to(f64), w, corr.dist)
         if use_rays:
             rc = ray_correspondences(Y[:, :, m.s_posed].transpose(1, 2), normals, rays,
-                                     opt.max_distance, opt.ray_min_cos)
+                                     opt.max_distance, opt.ray_min_cos, groups=groups)
             corr = Correspondences(torch.cat([corr.src, rc.src], 1), torch.cat([corr.tgt, rc.tgt.to(f64)], 1),
                                    torch.cat([corr.weight, rc.weight.to(f64) * opt.ray_weight], 1),
                                    torch.cat([corr.dist, rc.dist.to(corr.dist.dtype)], 1))
@@ -1556,7 +1557,7 @@ class Tracker:
         K = init.shape[0]
         y, w = (None, None) if anchors is None else (anchors[0].expand(K, -1, -1), anchors[1].expand(K, -1))
         if rays is not None:
-            rays = type(rays)(*(x.expand(K, *x.shape[1:]) for x in rays))
+            rays = rays.expand(K)
         return solve_pose(
             self.points, self.labels, self.joints, hull.expand(K, -1, -1),
             None if lengths is None else lengths.expand(K), init,

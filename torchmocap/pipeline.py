@@ -643,7 +643,7 @@ class Pipeline:
                 # relative motion shows the subject's joints rather than the model's
                 o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
             kw = extra
-            if p == passes - 1 and hulls.rays is not None and self.config.icp.silhouette_weight > 0:
+            if p == passes - 1 and hulls.rays is not None:  # computed with icp.silhouette_weight > 0
                 # the contour rays in the real pass (in the refinement passes they changed little
                 # and cost as much)
                 kw = {**extra, "rays": hulls.rays}

@@ -202,7 +202,7 @@ def subject_with_own_chain(
     lm = pseudo_landmarks(model)
     frames = anatomical_frames(joints[None], {k: v[None] for k, v in lm.items()})[0]
     new = copy_model(model, joints=joints, rest_frames=frames.to(model.rest_frames),
-                      name=f"{model.name}+own_chain")
+                     name=f"{model.name}+own_chain")
     new.joint_offsets = getattr(model, "joint_offsets", torch.zeros_like(off)) + off
     return new
 
