@@ -83,7 +83,7 @@ HARD_JOINT_CELLS = ((8, "clean"),)
 JOINT_OFFSET_STD = 0.015
 #: Seconds of each motion covered by the frames (fps = frames / span unless --fps is given):
 #: one gait stride, one squat repetition, the whole throw, the whole turn, two jacks.
-MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "jacks": 2.4, "stand": 1.0}
+MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "jacks": 2.4, "rom": 6.0, "stand": 1.0}
 
 DEFAULT_FRAMES = 30
 DEFAULT_SIZE = (480, 360)  # the demo's size; --size 640x480 for finer silhouettes

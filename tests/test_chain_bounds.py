@@ -60,3 +60,18 @@ def test_own_chain_offsets_and_what_score_recovers(cb, repo, tmp_path):
     assert cb.main([str(cap), "--json", str(out)]) == 0
     assert json.loads(out.read_text())[0]["offset_mm"] == pytest.approx(r["offset_mm"])
     assert np.isfinite(list(s.values())).all()
+
+
+def test_a_rom_trial_reveals_every_joint(cb, repo, tmp_path):
+    # the functional calibration trial moves every joint about two axes, so SCoRE on the true
+    # poses finds the displaced joints exactly once the prior is weak, which no benchmark motion
+    # does (the gait above leaves millimetres at the weakest prior)
+    body = repo.model(40, dtype=torch.float64)
+    subject = synth.subject_with_own_chain(body, 0.015, seed=3)
+    rig = ring_rig(2, size=(64, 48))
+    cap = synth.synthesize(tmp_path / "rom", subject, motions.rom(24, 4.0), rig, seed=0, write_masks=False)
+    s = cb.bounds(cap, repo)["score_true_poses_mm"]
+    gait, _ = _capture(tmp_path, repo, 0.015, "gait")
+    g = cb.bounds(gait, repo)["score_true_poses_mm"]
+    assert s["0.001"] < 0.5 and g["0.001"] > 2.0
+    assert s["0.01"] < g["0.01"]

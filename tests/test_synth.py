@@ -309,6 +309,35 @@ class TestMotions:
         assert float((pelvis - pelvis[0]).norm(dim=-1).max()) < 0.02
         assert torch.allclose(J[36], J[0], atol=1e-6)
 
+    def test_rom_turns_every_joint_about_two_axes(self):
+        # a joint centre is identifiable from the motion only if it rotates about more than one
+        # axis: the rotation vectors of every joint's local rotation must span at least a plane
+        from scipy.spatial.transform import Rotation
+
+        m = motions.rom(61, 10.0)
+        for joint in names.JOINTS:
+            seg = names.SEGMENT_INDEX[names.JOINT_SEGMENTS[joint][1]]
+            rv = Rotation.from_matrix(m.local_rotations[:, seg].numpy()).as_rotvec()  # (T, 3)
+            sv = np.linalg.svd(rv - rv.mean(0), compute_uv=False) / math.sqrt(len(rv))
+            assert math.degrees(sv[1]) > 1.5, (joint, np.degrees(sv))  # rms over the trial
+        # the legs take turns: each lifted leg starts and ends at rest, the other knee stays at 5°
+        lk, rk = m.angles["left_knee"][:, 0], m.angles["right_knee"][:, 0]
+        assert float(lk[:31].max()) > 50 and float(lk[31:].max()) == pytest.approx(5.0)
+        assert float(rk[:30].max()) == pytest.approx(5.0) and float(rk[30:].max()) > 50
+        assert float(lk[0]) == pytest.approx(5.0) and float(rk[-1]) == pytest.approx(5.0)
+
+    def test_rom_stands_on_one_foot(self, anny):
+        m = motions.ground(motions.rom(61, 10.0), anny)
+        poses = anny.forward_kinematics(m.local_rotations, m.root_translation)
+        verts = anny.pose_rigid(poses)
+        lab = anny.labels
+        low = {f: verts[:, lab == names.SEGMENT_INDEX[f], 2].amin(-1) for f in ("left_foot", "right_foot")}
+        mid_left, mid_right = 15, 45  # the middle of each leg's half
+        assert float(low["right_foot"][mid_left]) == pytest.approx(0.0, abs=1e-9)
+        assert float(low["left_foot"][mid_left]) > 0.05
+        assert float(low["left_foot"][mid_right]) == pytest.approx(0.0, abs=1e-9)
+        assert float(low["right_foot"][mid_right]) > 0.05
+
     @pytest.mark.parametrize("joint", ["left_knee", "right_knee", "left_hip", "right_shoulder", "left_elbow"])
     def test_joint_rotation_inverts_kinematics(self, joint):
         g = torch.Generator().manual_seed(3)

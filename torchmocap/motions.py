@@ -42,6 +42,7 @@ __all__ = [
     "throw",
     "turn",
     "jacks",
+    "rom",
     "stand",
     "MOTIONS",
     "get_motion",
@@ -459,6 +460,55 @@ def jacks(
     return b.build("jacks", "floor")
 
 
+def rom(
+    T: int,
+    fps: float = 60.0,
+    duration: float = 6.0,
+    arm_adduction_deg: float = 35.0,
+) -> Motion:
+    """A functional calibration trial ("range of motion"): every joint moves in two planes.
+
+    What a gait lab records before the trials to locate a subject's joint centres functionally
+    (the star-arc and circumduction movements of SCoRE / Ehrig et al. 2006): a joint centre is
+    only identifiable from the motion of the two segments about it if it rotates about more than
+    one axis. Over ``duration`` seconds the arms circle at the shoulders with internal/external
+    rotation, the elbows flex and pronate, the wrists flex and deviate, the trunk and head bend
+    forwards, sideways and twist; the left leg circles at the hip with knee flexion and ankle
+    circles during the first half while the right leg stands, then the right leg (the mirror).
+    Each lifted leg starts and ends in the rest pose (a smooth envelope), so the trial is
+    continuous.
+
+    Args:
+        T: number of frames.
+        fps: frames per second.
+        duration: seconds of the whole trial.
+        arm_adduction_deg: shoulder adduction about which the arms circle.
+
+    Returns:
+        a :class:`Motion` with contact ``"floor"`` (the standing foot on the floor).
+    """
+    b = _Builder(T, fps)
+    u = np.clip(b.t / duration, 0, 1)
+    two = 2 * np.pi
+    for side, ph in (("left", 0.0), ("right", 0.5)):
+        # arms: a full shoulder circle, rotation at another rate; elbows and wrists likewise
+        b.set(f"{side}_shoulder", 45.0 + 45.0 * np.sin(two * u + ph),
+              arm_adduction_deg - 30.0 - 35.0 * np.cos(two * u + ph), 30.0 * np.sin(two * 1.5 * u))
+        b.set(f"{side}_elbow", 60.0 - 45.0 * np.cos(two * 1.5 * u + ph), 0.0, 35.0 * np.sin(two * u))
+        b.set(f"{side}_wrist", 30.0 * np.sin(two * 2 * u), 15.0 * np.cos(two * 1.5 * u), 0.0)
+        # legs: this leg's half of the trial, the other leg standing
+        half = (u < 0.5) if side == "left" else (u >= 0.5)
+        v = np.clip(2 * u - (0.0 if side == "left" else 1.0), 0, 1)
+        env = np.sin(np.pi * v) ** 2 * half
+        b.set(f"{side}_hip", env * (25.0 + 25.0 * np.sin(two * v)), env * (-15.0 + 15.0 * np.cos(two * v)),
+              env * 15.0 * np.sin(two * 1.5 * v))
+        b.set(f"{side}_knee", 5.0 + env * (35.0 - 30.0 * np.cos(two * 1.5 * v)), 0.0, env * 15.0 * np.sin(two * v))
+        b.set(f"{side}_ankle", env * 20.0 * np.sin(two * 1.5 * v), env * 15.0 * np.cos(two * v), 0.0)
+    b.set("lumbar", 12.0 * np.sin(two * u), 10.0 * np.sin(two * 1.5 * u), 20.0 * np.sin(two * 0.5 * u))
+    b.set("neck", 15.0 * np.sin(two * 1.5 * u), 12.0 * np.cos(two * u), 30.0 * np.sin(two * u))
+    return b.build("rom", "floor")
+
+
 def stand(T: int, fps: float = 60.0, arm_adduction_deg: float = 0.0) -> Motion:
     """The rest pose held still (optionally with the arms brought down).
 
@@ -478,6 +528,7 @@ MOTIONS: dict[str, Callable[..., Motion]] = {
     "throw": throw,
     "turn": turn,
     "jacks": jacks,
+    "rom": rom,
     "stand": stand,
 }
 """Motion name -> generator ``f(T, fps, **options) -> Motion``."""
