@@ -41,7 +41,7 @@ body:
   num_points: 5000
   scale_to_stature: true
   max_scale: 0.08
-  min_skin_weight: 0.8
+  min_skin_weight: 0.0
   hull_volume_factor: 1.15
 icp:
   iterations: 25
@@ -73,6 +73,7 @@ icp:
   frame_coarse_iterations: 10
   frame_coarse_distance: 0.2
   frame_coarse_points: 0
+  skinning: true
   refine_joints: 1
   refine_joint_scale: 0.05
   silhouette_weight: 2.0

@@ -666,3 +666,16 @@ def test_select_from_a_carved_hull(repo, i):
         values = np.unique(P[repo.sex == m.sex, a])
         step = np.abs(np.searchsorted(values, P[k, a] - 1e-9) - np.searchsorted(values, P[i, a] - 1e-9))
         assert step <= 1, (i, k, axis, float(st.top[0]), float(st.volume[0]))
+
+
+def test_sample_surface_interpolates_vertex_values(model):
+    # interpolating the vertex positions themselves must give the sampled points back
+    from torchmocap.body.model import sample_surface
+
+    v = model.vertices.double()
+    pts, nrm, lab = sample_surface(v, model.faces, model.labels, 500, seed=2)
+    p2, n2, l2, at = sample_surface(v, model.faces, model.labels, 500, seed=2, weights=v)
+    assert torch.equal(pts, p2) and torch.equal(nrm, n2) and torch.equal(lab, l2)
+    torch.testing.assert_close(at, pts, atol=1e-12, rtol=0)
+    _, _, _, w = sample_surface(v, model.faces, model.labels, 500, seed=2, weights=model.skin_weights.double())
+    torch.testing.assert_close(w.sum(1), torch.ones(500, dtype=torch.float64), atol=1e-3, rtol=0)

@@ -129,6 +129,98 @@ def test_analytic_jacobian_matches_jacrev():
     torch.testing.assert_close(cost, (r**2).sum(-1), atol=1e-10, rtol=1e-12)
 
 
+def _skinned(body, width: float = 0.06):
+    """Blend weights for the procedural body: a point near a joint of its segment shares up to
+    half its weight with the segment across that joint (Gaussian in the distance to the joint)."""
+    from torchmocap.names import JOINT_PAIRS
+
+    pairs = torch.tensor(JOINT_PAIRS)
+    d = (body.points[:, None] - body.joints[None]).norm(dim=-1)  # (M, J)
+    lab = body.labels
+    mine = (pairs[None, :, 0] == lab[:, None]) | (pairs[None, :, 1] == lab[:, None])
+    d = torch.where(mine, d, torch.full_like(d, math.inf))
+    dj, j = d.min(1)
+    other = torch.where(pairs[j, 0] == lab, pairs[j, 1], pairs[j, 0])
+    w = 0.5 * torch.exp(-(dj / width) ** 2)
+    w = torch.where(torch.isfinite(dj) & (w > 1e-3), w, torch.zeros_like(w))
+    other = torch.where(w > 0, other, lab)
+    W = torch.zeros(lab.shape[0], S, dtype=F64)
+    W[torch.arange(lab.shape[0]), lab] = 1 - w
+    W[torch.arange(lab.shape[0]), other] += w
+    return (other, w), W
+
+
+def test_skinned_normal_equations_match_jacrev():
+    # the reference residual poses the points with the body module's linear blend skinning
+    from torchmocap.body import lbs
+
+    body = procedural_body(400, seed=3)
+    blend, W = _skinned(body)
+    assert (blend[1] > 0.1).sum() > 40  # enough blended points to matter
+    B, M = 2, body.points.shape[0]
+    g = torch.Generator().manual_seed(0)
+    poses = _random_pose(body, B, seed=1, spread=0.4)
+    poses = apply_increment(poses, 0.05 * torch.randn(B, S, 6, generator=g, dtype=F64), torch.zeros(B, S, 3, dtype=F64))
+    P = M + 50
+    corr = Correspondences(
+        src=torch.randint(0, M, (B, P), generator=g),
+        tgt=torch.randn(B, P, 3, generator=g, dtype=F64),
+        weight=torch.rand(B, P, generator=g, dtype=F64),
+        dist=torch.zeros(B, P, dtype=F64),
+    )
+    jw = torch.rand(NUM_JOINTS, generator=g, dtype=F64) * 10
+    cen = segment_centroids(body.points, body.labels)
+    centers = torch.einsum("bsij,sj->bsi", poses[..., :3, :3], cen) + poses[..., :3, 3]
+    w_H = 2.0
+
+    def f(delta):
+        p = apply_increment(poses, delta, centers)
+        y = lbs(p, body.points, W)  # (B, M, 3)
+        yy = torch.gather(y, 1, corr.src[..., None].expand(-1, -1, 3))
+        r = ((yy - corr.tgt) * (w_H * corr.weight)[..., None].sqrt()).reshape(B, -1)
+        a_p, a_c = joint_predictions(p, body.joints)
+        rj = ((a_p - a_c) * jw[:, None].sqrt()).reshape(B, -1)
+        return torch.cat([r, rj], 1)
+
+    d0 = torch.zeros(B, S, 6, dtype=F64)
+    Jr = torch.func.jacrev(f)(d0)
+    Jr = torch.stack([Jr[b, :, b].reshape(Jr.shape[1], 6 * S) for b in range(B)])
+    r = f(d0)
+    JtJ, Jtr, cost = normal_equations(poses, body.points, body.labels, corr, body.joints, None, w_H, jw, blend=blend)
+    torch.testing.assert_close(JtJ, Jr.transpose(1, 2) @ Jr, atol=1e-10, rtol=1e-12)
+    torch.testing.assert_close(Jtr, (Jr.transpose(1, 2) @ r[..., None])[..., 0], atol=1e-10, rtol=1e-12)
+    torch.testing.assert_close(cost, (r ** 2).sum(-1), atol=1e-10, rtol=1e-12)
+    # no blend weight: the rigid system
+    rigid = (blend[0], torch.zeros_like(blend[1]))
+    for a, b in zip(normal_equations(poses, body.points, body.labels, corr, body.joints, None, w_H, jw, blend=rigid),
+                    normal_equations(poses, body.points, body.labels, corr, body.joints, None, w_H, jw)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+
+
+def test_skinned_points_recover_a_skinned_pose():
+    # a hull posed by linear blend skinning: the skinned solve recovers the pose exactly, the
+    # rigid one cannot fit the blended skin
+    from torchmocap.body import lbs
+
+    body = procedural_body(3000)
+    blend, W = _skinned(body)
+    B = 2
+    truth = _random_pose(body, B, seed=2, spread=0.3)
+    hull = lbs(truth, body.points, W)
+    init = _perturb(body, truth, seed=5, angle_deg=5.0, shift=0.03)
+    opt = ICPOptions(max_iterations=80, symmetric=True, xtol=1e-10)
+    sk = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt, blend=blend)
+    rg = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
+    p_err = (lbs(sk.poses, body.points, W) - hull).norm(dim=-1)
+    r_err = roma.rotmat_geodesic_distance(sk.poses[..., :3, :3], truth[..., :3, :3])
+    r_rig = roma.rotmat_geodesic_distance(rg.poses[..., :3, :3], truth[..., :3, :3])
+    print(f"skinned: point {p_err.max():.2e} m, rot {r_err.max():.2e} rad; rigid rms {rg.rms.max():.2e} m, "
+          f"rot {r_rig.max():.2e} rad")
+    assert not sk.diverged.any()
+    assert p_err.max() < 1e-4 and r_err.max() < 1e-3 and sk.rms.max() < 1e-4
+    assert rg.rms.min() > 10 * sk.rms.max() and r_rig.max() > 5 * r_err.max()
+
+
 def test_exact_recovery_batched_equals_loop():
     body = procedural_body(3000)
     B = 3
@@ -595,6 +687,15 @@ def test_input_errors():
         TrackerOptions(init="magic")
 
 
+def test_blend_of_the_wrong_length_is_refused():
+    body = procedural_body(300)
+    hull = transform_points(_random_pose(body, 1, seed=0), body.points, body.labels)
+    M = body.points.shape[0]
+    with pytest.raises(ShapeError, match="blend"):
+        solve_pose(body.points, body.labels, body.joints, hull,
+                   blend=(body.labels[:-1], torch.zeros(M - 1, dtype=F64)))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")
 def test_cuda_matches_cpu():
     body = procedural_body(2000)
@@ -606,6 +707,15 @@ def test_cuda_matches_cpu():
     dev = torch.device("cuda")
     gpu = solve_pose(body.points.to(dev), body.labels.to(dev), body.joints.to(dev), hull.to(dev), init_poses=init.to(dev), options=opt)
     assert gpu.poses.device.type == "cuda"
+    torch.testing.assert_close(gpu.poses.cpu(), cpu.poses, atol=1e-6, rtol=0)
+    # skinned points: the same on both devices
+    blend, W = _skinned(body)
+    from torchmocap.body import lbs
+
+    hull = lbs(truth, body.points, W)
+    cpu = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt, blend=blend)
+    gpu = solve_pose(body.points.to(dev), body.labels.to(dev), body.joints.to(dev), hull.to(dev),
+                     init_poses=init.to(dev), options=opt, blend=(blend[0].to(dev), blend[1].to(dev)))
     torch.testing.assert_close(gpu.poses.cpu(), cpu.poses, atol=1e-6, rtol=0)
 
 

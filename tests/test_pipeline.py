@@ -351,3 +351,32 @@ def test_calibration_refinement_without_mediapipe_is_one_line(capture, tmp_path,
                                 "calibration.refine=landmarks"], "mediapipe", "pip install")
     assert "calibration" in line or "mediapipe" in line
     assert not (tmp_path / "r" / "report.json").exists()
+
+
+def test_skinned_model_points_carry_the_models_skin_weights():
+    # icp.skinning: each point blends its two heaviest segments with the model's own weights
+    import torch
+
+    from torchmocap.body import load_repository
+    from torchmocap.config import load_config
+    from torchmocap.pipeline import Pipeline
+
+    model = load_repository().model(40, dtype=torch.float64)
+    rigid = Pipeline(load_config(None, ["icp.skinning=false"]), progress=False).model_points(model)
+    assert rigid[3] is None
+    pipe = Pipeline(load_config(None, ["icp.skinning=true", "body.min_skin_weight=0", "body.num_points=4000"]),
+                    progress=False)
+    pts, nrm, lab, (sec, w) = pipe.model_points(model)
+    assert pts.shape == (4000, 3) and sec.shape == lab.shape == w.shape == (4000,)
+    assert float(w.min()) >= 0 and float(w.max()) < 1
+    assert bool((sec[w > 0] != lab[w > 0]).all()) and bool((sec[w == 0] == lab[w == 0]).all())
+    # anny's skin blends over a good part of the body: a point of the rigid core has w = 0, one
+    # between two segments shares its weight
+    assert 0.05 < float(w.mean()) < 0.4 and float((w == 0).float().mean()) > 0.1
+    # the weights are the nearest vertex's, up to the interpolation across the sampled face
+    v = model.vertices
+    near = torch.cdist(pts.double(), v.double()).argmin(1)
+    W = model.skin_weights.double()[near]
+    own, other = W.gather(1, lab[:, None])[:, 0], W.gather(1, sec[:, None])[:, 0]
+    share = torch.where(w > 0, other / (own + other).clamp(min=1e-12), torch.zeros_like(w))
+    assert float((share - w.double()).abs().median()) < 0.05

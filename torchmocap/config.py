@@ -97,9 +97,12 @@ class BodyConfig:
     selection frames)."""
     max_scale: float = 0.08
     """The scale stays within 1 ± this."""
-    min_skin_weight: float = 0.8
+    min_skin_weight: float = 0.0
     """ICP model points come only from faces whose vertices all weigh at least this on their own
-    segment (0 = the whole surface); skin that blends between segments is left to the soft joints."""
+    segment (0 = the whole surface). With rigid points (``icp.skinning: false``) 0.8 keeps the skin
+    that blends between segments out, for the soft joints to absorb (the default before the
+    seventh landing); with skinning the blended skin is modelled and the whole surface is used
+    (tuning cells, 8 cameras clean: 0.8 / 0.5 / 0 gave 25.7 / 23.5 / 23.7 mm)."""
     hull_volume_factor: float = 1.15
     """The hull's volume is divided by this before matching it to model volumes. A visual hull
     over-estimates the body, more with fewer cameras and coarser voxels: 8 ring cameras and 1 cm
@@ -205,6 +208,12 @@ class ICPConfig:
     weighted by the stride; 0: all of them). The stage makes tracking about 2.5-3x slower (demo:
     2.1-2.6 -> 5.7-7.3 s); 3000 points: 4.4-5.1 s, tuning cells 38.7 -> 40.3 mm with 8 cameras,
     77.0 -> 76.7 mm with 4 (within the cells' scatter)."""
+    skinning: bool = True
+    """Pose the ICP's model points by linear blend skinning over their two heaviest segments
+    (the model's own skin weights) instead of rigidly with one segment: the skin near a joint then
+    follows both segments and pulls on both (docs/tracking.md, "Skinned model points"). On the
+    benchmark's tuning cells, with ``body.min_skin_weight`` 0: 8 cameras clean 26.1 -> 23.7 mm,
+    4 cameras clean 44.5 -> 41.3 mm; the pelvis's rotation drift 4.4 -> 2.5 degrees."""
     refine_joints: int = 1
     """Passes of functional joint-centre refinement: the joints are re-estimated from the tracked
     segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints).

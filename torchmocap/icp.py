@@ -494,9 +494,14 @@ class _Model:
             both segments' images of each axis are posed with the rest (directions, ``h = 0``).
         limits: joint limits ``(pairs (L, 2), proximal axes (L, 3), distal axes (L, 3), bounds
             (L,), weights (L,))`` (float64), optional: the axes are posed as directions.
+        blend: skinned points ``(second segments (M,) long, weights (M,) float64)``, optional:
+            point m is posed as ``(1 - w_m) T_{labels[m]} x_m + w_m T_{second[m]} x_m`` (linear
+            blend skinning over two segments), and so is its normal; ``w_m = 0`` is a rigid point.
+            The offsets ``R_b (x - c_b)`` of the second segment are posed as well (the Jacobian).
     """
 
-    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None, hinges=None, limits=None):
+    def __init__(self, points, labels, joints, pairs, jw, centroids, S, normals=None, hinges=None, limits=None,
+                 blend=None):
         f64 = torch.float64
         dev = points.device
         M = self.M = points.shape[0]
@@ -533,11 +538,36 @@ class _Model:
             self.NL = l_pairs.shape[0]
             self.lpairs, self.lb, self.lw = l_pairs, l_b.to(f64), l_w.to(f64)
             parts.append((torch.cat([l_vp, l_vd]).to(f64), 0.0, torch.cat([l_pairs[:, 0], l_pairs[:, 1]])))
+        self.blend = blend is not None
+        if self.blend:
+            b_seg, b_w = blend[0].to(dev).long(), blend[1].to(dev, f64)
+            parts.append((points - c.index_select(0, b_seg), 0.0, b_seg))  # the second offsets
         C = sum(v.shape[0] for v, _, _ in parts)
         vh = torch.cat([torch.cat([v, torch.full_like(v[:, :1], h)], 1) for v, h, _ in parts])  # (C, 4)
         seg = torch.cat([s for _, _, s in parts])
         G = torch.zeros(S, 4, C, dtype=f64, device=dev)
         G[seg, :, torch.arange(C, device=dev)] = vh
+        if self.blend:
+            # the posed points (and normals) blend their two segments' transforms: the columns of
+            # the first segment are scaled by 1 - w, the second segment's rows get w
+            cols = [torch.arange(M, device=dev)]
+            if normals is not None:
+                cols.append(sum(v.shape[0] for v, _, _ in parts[:5]) + torch.arange(M, device=dev))
+            for col in cols:
+                G[labels, :, col] *= (1.0 - b_w)[:, None]
+                G.index_put_((b_seg[:, None].expand(-1, 4), torch.arange(4, device=dev)[None].expand(M, -1),
+                              col[:, None].expand(-1, 4)), vh[col] * b_w[:, None], accumulate=True)
+            self.a_w, self.b_w, self.b_seg = 1.0 - b_w, b_w, b_seg
+            # pairs of segments that share points: one group per (first, second), K = rigid points
+            mixed = b_w > 0
+            key = torch.where(mixed, labels * S + b_seg, torch.full_like(labels, S * S))
+            uk, gid = torch.unique(key, return_inverse=True)
+            real = uk < S * S
+            self.b_groups = int(real.sum())
+            self.b_gid = gid  # (M,) group of each point; b_groups for the rigid ones
+            ka, kb = uk[real] // S, uk[real] % S
+            eyeS = torch.eye(S, dtype=f64, device=dev)
+            self.b_Ea, self.b_Eb = eyeS[ka], eyeS[kb]  # (K, S) one-hot
         self.G = G.view(4 * S, C)
         o = [0]
         for v, _, _ in parts:
@@ -548,6 +578,8 @@ class _Model:
         self.s_hinge = slice(o[k], o[k + 1]) if hinges is not None else None
         k += hinges is not None
         self.s_limit = slice(o[k], o[k + 1]) if limits is not None else None
+        k += limits is not None
+        self.s_d2 = slice(o[k], o[k + 1]) if self.blend else None
         self.onehotT = torch.zeros(M, S, dtype=f64, device=dev).scatter_(1, labels[:, None], 1.0)
         self.ones = torch.ones(1, 1, M, dtype=f64, device=dev)
         fi, fk, L, Ku, Ki = _constants()
@@ -621,13 +653,22 @@ def _normal_eq(m: _Model, Y, corr: Correspondences, tgt_t, w_H: float, in_order:
         seg = m.labels.index_select(0, corr.src.reshape(-1)).reshape(B, P, 1)
         ones = torch.ones(B, 1, P, dtype=f64, device=Y.device)
         OHt = torch.zeros(B, P, S, dtype=f64, device=Y.device).scatter_(2, seg, 1.0)
-    X = torch.cat([ones, d, y - tgt_t], 1)  # (B, 7, P): 1, d, e
-    Xw = X * (corr.weight if w_H == 1 else w_H * corr.weight)[:, None, :]
+    e = y - tgt_t
+    pw = corr.weight if w_H == 1 else w_H * corr.weight  # (B, P)
+    if m.blend:
+        src = corr.src
+        wa = m.a_w.index_select(0, src.reshape(-1)).reshape(B, 1, P)
+        ones, d0, d = wa, d, d * wa  # the first segment's Jacobian is (1 - w) [-skew(d), I]
+    X = torch.cat([ones, d, e], 1)  # (B, 7, P): 1, d, e
+    Xw = X * pw[:, None, :]
     F = X.index_select(1, m.fi) * Xw.index_select(1, m.fk)  # (B, 22, P)
     out = m.L @ (F @ OHt)  # (B, 43, S)
     JtJ = (out[:, :36].transpose(1, 2).reshape(B, S, 6, 1, 6) * m.eyeS).reshape(B, 6 * S, 6 * S)
     g = out[:, 36:42].transpose(1, 2).reshape(B, 6 * S)
     cost = out[:, 42].sum(-1)
+    if m.blend:
+        H2, g2 = _blend_eq(m, Y, corr.src, e, pw, wa, d0)
+        JtJ, g = JtJ + H2, g + g2
     J = m.J
     if J:
         pred = m.predictions(Y)
@@ -638,6 +679,56 @@ def _normal_eq(m: _Model, Y, corr: Correspondences, tgt_t, w_H: float, in_order:
         g = torch.baddbmm(g[..., None], JdW, r)[..., 0]
         cost = cost + (m.wrow * r[..., 0] * r[..., 0]).sum(-1)
     return JtJ, g, cost
+
+
+def _blend_eq(m: _Model, Y, src, e, pw, wa, da):
+    """What the skinned points (:class:`_Model` ``blend``) add to :func:`_normal_eq`: the second
+    segment's diagonal blocks and gradient, and the blocks that couple the two segments.
+
+    A point posed ``(1 - w) y_a + w y_b`` has the Jacobian ``(1 - w) J_a`` and ``w J_b`` with
+    ``J_s = [-skew(d_s), I]`` (d_s: its offset from segment s's posed centroid), so it adds
+    ``w² J_b^T J_b`` and ``w J_b^T e`` to segment b and ``(1 - w) w J_a^T J_b`` to the (a, b) block.
+
+    Args:
+        src: (B, P) model point of each pair; e: (B, 3, P) residuals; pw: (B, P) pair weights;
+        wa: (B, 1, P) the first segment's weight 1 - w; da: (B, 3, P) the first segment's offsets.
+
+    Returns:
+        JtJ (B, 6S, 6S) and gradient (B, 6S) contributions.
+    """
+    B, S, P = e.shape[0], m.S, e.shape[2]
+    f64 = e.dtype
+    flat = src.reshape(-1)
+    wb = m.b_w.index_select(0, flat).reshape(B, 1, P)
+    idx = src[:, None, :].expand(-1, 3, -1)
+    db = torch.gather(Y[:, :, m.s_d2], 2, idx)  # (B, 3, P)
+    Xb = torch.cat([wb, db * wb, e], 1)
+    F = Xb.index_select(1, m.fi) * (Xb * pw[:, None, :]).index_select(1, m.fk)
+    seg = m.b_seg.index_select(0, flat).reshape(B, P, 1)
+    OH = torch.zeros(B, P, S, dtype=f64, device=e.device).scatter_(2, seg, 1.0)
+    out = m.L @ (F @ OH)
+    H = (out[:, :36].transpose(1, 2).reshape(B, S, 6, 1, 6) * m.eyeS).reshape(B, 6 * S, 6 * S)
+    g = out[:, 36:42].transpose(1, 2).reshape(B, 6 * S)
+    K = m.b_groups
+    if K:
+        w = pw[:, None, :] * wa * wb  # (B, 1, P): (1 - w) w
+        wda = w * da
+        feats = torch.cat([w, wda, w * db, (wda[:, :, None, :] * db[:, None, :, :]).reshape(B, 9, P)], 1)
+        gid = m.b_gid.index_select(0, flat).reshape(B, P, 1)
+        OHg = torch.zeros(B, P, K + 1, dtype=f64, device=e.device).scatter_(2, gid, 1.0)
+        sums = (feats @ OHg)[..., :K].transpose(1, 2)  # (B, K, 16)
+        sw, sa, sb = sums[..., 0], sums[..., 1:4], sums[..., 4:7]
+        sab = sums[..., 7:16].reshape(B, K, 3, 3)  # sum w d_a d_b^T
+        eye3 = torch.eye(3, dtype=f64, device=e.device)
+        blk = torch.zeros(B, K, 6, 6, dtype=f64, device=e.device)
+        tr = sab.diagonal(dim1=-2, dim2=-1).sum(-1)
+        blk[..., :3, :3] = tr[..., None, None] * eye3 - sab.transpose(-1, -2)  # sum w ((d_a.d_b) I - d_b d_a^T)
+        blk[..., :3, 3:] = _skew(sa)
+        blk[..., 3:, :3] = -_skew(sb)
+        blk[..., 3:, 3:] = sw[..., None, None] * eye3
+        Cr = torch.einsum("ka,bkij,kc->baicj", m.b_Ea, blk, m.b_Eb).reshape(B, 6 * S, 6 * S)
+        H = H + Cr + Cr.transpose(1, 2)
+    return H, g
 
 
 def _anchor_eq(m: _Model, Y, anchors, anchor_weights):
@@ -708,6 +799,7 @@ def normal_equations(
     joint_weights: torch.Tensor | None = None,
     centroids: torch.Tensor | None = None,
     posed: torch.Tensor | None = None,
+    blend: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gauss–Newton system ``J^T J``, gradient ``J^T r`` and cost ``r^T r``, block-assembled.
 
@@ -716,7 +808,7 @@ def normal_equations(
     and two off-diagonal blocks. Everything is accumulated in float64.
 
     Args: as :func:`jacobian`, plus ``posed`` (B, M, 3), the posed model points if already
-        computed.
+        computed, and ``blend`` (skinned points, as :func:`solve_pose`).
 
     Returns:
         JtJ (B, 6S, 6S), Jtr (B, 6S) and cost (B,), all float64.
@@ -730,7 +822,7 @@ def normal_equations(
     J = pairs.shape[0]
     P64 = poses.to(f64)
     jw = _joint_weights(1.0, joint_weights, J, P64)
-    m = _Model(points.to(f64), labels, joints, pairs, jw, centroids, S)
+    m = _Model(points.to(f64), labels, joints, pairs, jw, centroids, S, blend=blend)
     Y = m.pose(P64)
     if posed is not None:
         Y = Y.clone()
@@ -907,6 +999,7 @@ def solve_pose(
     hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     limits: tuple[torch.Tensor, ...] | None = None,
     rays=None,
+    blend: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> PoseSolution:
     """Fit the articulated model to B hull point sets (batched soft-joint articulated ICP).
 
@@ -945,6 +1038,11 @@ def solve_pose(
             ``model_normals``): every ray is paired with the posed model point that grazes it
             (:func:`torchmocap.contours.ray_correspondences`, gated at ``options.max_distance``),
             weighted ``options.ray_weight``; these pairs join the point term.
+        blend: skinned model points ``(second segments (M,) long, weights w (M,))``, optional:
+            point m moves as ``(1 - w_m) T_{labels[m]} x_m + w_m T_{second[m]} x_m``, linear
+            blend skinning over its two heaviest segments (``w = 0``: rigid), and pulls on both
+            segments (the Gauss–Newton system gets the blocks that couple them). The skin near a
+            joint then follows both of its segments, as a skinned body's does.
 
     Returns:
         :class:`PoseSolution`; poses in ``points.dtype`` on ``hull.device``.
@@ -966,7 +1064,7 @@ def _build_nn(opt: ICPOptions, hull: torch.Tensor, lengths: torch.Tensor | None)
 
 def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_normals, hull_normals, joint_weights,
                 pairs, options, nn, anchors, anchor_weights, prior_poses, prior_weight, hinges,
-                limits, rays) -> PoseSolution:
+                limits, rays, blend) -> PoseSolution:
     """:func:`solve_pose` (its body, run in inference mode)."""
     opt = options or ICPOptions()
     check_shape(hull, ["B", "N", "3"], "hull")
@@ -996,6 +1094,10 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
     # are near each other (cache-friendlier k-d tree queries); no output depends on this order.
     order = _locality_order(points, labels)
     points, labels = points[order], labels[order]
+    if blend is not None:
+        check_shape(blend[0], [str(order.shape[0])], "blend second segments")
+        check_shape(blend[1], [str(order.shape[0])], "blend weights")
+        blend = (blend[0].to(dev)[order], blend[1].to(device=dev, dtype=f64)[order])
     if model_normals is not None:
         model_normals = model_normals.to(dev)[order]
     P64 = points.to(f64)
@@ -1050,7 +1152,7 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
     def prior_residual(p):
         return roma.rotmat_to_rotvec(p[..., :3, :3] @ prior_R.transpose(-1, -2))  # (B, S, 3)
 
-    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn, hinges, limits)
+    m = _Model(P64, labels, joints, pairs_t, jw, centroids, S, mn, hinges, limits, blend)
     M = P64.shape[0]
     y2 = None if anchors is None else torch.cat([anchors, anchors], 1)  # (B, 2J, 3)
     w2 = None if anchors is None else torch.cat([anchor_weights, anchor_weights], 1)
@@ -1522,6 +1624,7 @@ class Tracker:
         options: :class:`TrackerOptions`.
         hinges: soft hinges for every solve (``hinges`` of :func:`solve_pose`), optional.
         limits: joint limits for every solve (``limits`` of :func:`solve_pose`), optional.
+        blend: skinned points for every solve (``blend`` of :func:`solve_pose`), optional.
     """
 
     def __init__(
@@ -1534,10 +1637,12 @@ class Tracker:
         options: TrackerOptions | None = None,
         hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
         limits: tuple[torch.Tensor, ...] | None = None,
+        blend: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
         self.options = options or TrackerOptions()
         self.hinges = hinges
         self.limits = limits
+        self.blend = blend
         _check_model(points, labels, joints, normals, NUM_SEGMENTS)
         self.points, self.labels, self.joints = points, labels, joints
         self.normals, self.joint_weights = normals, joint_weights
@@ -1564,7 +1669,7 @@ class Tracker:
             model_normals=self.normals, hull_normals=None if normals is None else normals.expand(K, -1, -1),
             joint_weights=self.joint_weights, options=opt, anchors=y, anchor_weights=w,
             prior_poses=prior_poses, prior_weight=prior_weight, hinges=self.hinges, limits=self.limits, nn=nn,
-            rays=rays,
+            rays=rays, blend=self.blend,
         )
 
     def _hull_nn(self, hull, lengths, K: int):

@@ -122,8 +122,8 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
 
     def tile(f: int, max_side: int | None = None) -> np.ndarray:
         img = capture.read_frames([cap_frames[f]])[0]  # (C, 3, H, W)
-        verts = model.pose_rigid(torch.as_tensor(result.poses[f], dtype=model.vertices.dtype,
-                                                 device=model.vertices.device)).cpu().double()
+        verts = pipeline.posed_mesh(model, torch.as_tensor(result.poses[f], dtype=model.vertices.dtype,
+                                                           device=model.vertices.device)).cpu().double()
         r = rig
         if max_side is not None and int(rig.sizes.max()) > max_side:
             r = rig.with_sizes(torch.div(rig.sizes * max_side, rig.sizes.max(), rounding_mode="floor"))

@@ -518,7 +518,8 @@ class Pipeline:
                               temporal_weight=c.temporal_weight)
 
     def model_points(self, model):
-        """ICP model points (M, 3), normals (M, 3) and labels (M,), sampled uniformly by area.
+        """ICP model points (M, 3), normals (M, 3), labels (M,), sampled uniformly by area, and
+        their skinning (:meth:`model_blend`; None unless ``icp.skinning``).
 
         Only faces whose three vertices have a skin weight of at least ``body.min_skin_weight`` on
         the face's segment are sampled: near the joints the skin blends between segments, so a
@@ -541,8 +542,24 @@ class Pipeline:
             if n and int((keep & seg).sum()) < n // 2:
                 thr = rigid[seg].sort(descending=True).values[n // 2 - 1] if n > 1 else rigid[seg][0]
                 keep |= seg & (rigid >= thr)
-        pts, nrm, lab = sample_surface(model.vertices, f[keep], lab_v, self.config.body.num_points, seed=self.config.seed)
-        return pts.to(self.device, self.dtype), nrm.to(self.device, self.dtype), lab.to(self.device)
+        pts, nrm, lab, pw = sample_surface(model.vertices, f[keep], lab_v, self.config.body.num_points,
+                                           seed=self.config.seed, weights=w)
+        return (pts.to(self.device, self.dtype), nrm.to(self.device, self.dtype), lab.to(self.device),
+                self.model_blend(lab, pw))
+
+    def model_blend(self, lab, pw):
+        """``icp.skinning``: each point's second-heaviest segment and its share of the two
+        heaviest weights, ``(second (M,), w (M,))`` for :func:`~torchmocap.icp.solve_pose`'s
+        ``blend`` (w = 0 where the point is rigid), or None when skinning is off."""
+        if not self.config.icp.skinning:
+            return None
+        pw = pw.to(torch.float64)
+        own = pw.gather(1, lab[:, None])[:, 0]
+        w2, sec = pw.scatter(1, lab[:, None], -1.0).max(1)
+        wb = w2.clamp(min=0) / (own + w2.clamp(min=0)).clamp(min=1e-12)
+        wb = torch.where(wb < 1e-3, torch.zeros_like(wb), wb)
+        sec = torch.where(wb > 0, sec, lab)
+        return sec.to(self.device), wb.to(self.device, self.dtype)
 
     def landmark_inputs(self, model, hulls: HullSequence, rig: CameraRig):
         """Start poses (T, S, 4, 4), observed joints (T, J, 3) and anchor weights (T, J) from the
@@ -623,7 +640,7 @@ class Pipeline:
             extra = {"start_poses": start}
             if self.config.icp.landmark_weight > 0:
                 extra.update(anchors=obs, anchor_weights=aw)
-        pts, nrm, lab = self.model_points(model)
+        pts, nrm, lab, blend = self.model_points(model)
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
         for j, w in self.config.icp.joint_weights.items():
             jw[names.JOINT_INDEX[j]] = float(w)
@@ -652,7 +669,7 @@ class Pipeline:
                 kw = {**kw, "start_poses": res.soft_poses}
                 o = replace(o, warm_start=True)
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
-                              hinges=self.hinges(model), limits=self.limits(model))
+                              hinges=self.hinges(model), limits=self.limits(model), blend=blend)
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **kw)
         self.tracked_joints = joints
         self._tic("track", t0)
@@ -666,6 +683,12 @@ class Pipeline:
         a = a.cpu().numpy()
         return {j: a[:, k] for k, j in enumerate(LOWER_LIMB_JOINTS)}
 
+    def posed_mesh(self, model, poses: torch.Tensor) -> torch.Tensor:
+        """The model's mesh vertices (..., V, 3) at segment poses (..., S, 4, 4) as the tracker
+        moves its points: skinned with ``icp.skinning``, each vertex rigid with its segment
+        without."""
+        return model.pose_lbs(poses) if self.config.icp.skinning else model.pose_rigid(poses)
+
     def silhouette_iou(self, model, poses: torch.Tensor, hulls: HullSequence, rig: CameraRig,
                        valid: np.ndarray) -> np.ndarray:
         """IoU (T, C) between the posed model's silhouette and the observed (down-sampled) mask."""
@@ -677,7 +700,7 @@ class Pipeline:
         small = rig.with_sizes(hulls.small_sizes).to("cpu", torch.float32)
         T, C = hulls.masks_small.shape[:2]
         out = np.full((T, C), np.nan)
-        verts = model.pose_rigid(poses.to(self.device, self.dtype)).cpu().float()
+        verts = self.posed_mesh(model, poses.to(self.device, self.dtype)).cpu().float()
         faces = model.faces.cpu()
         for c in range(C):
             cam = small.select([c])

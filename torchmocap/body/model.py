@@ -262,7 +262,8 @@ def sample_surface(
     labels: torch.Tensor,
     n: int,
     seed: int = 0,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    weights: Optional[torch.Tensor] = None,
+) -> tuple[torch.Tensor, ...]:
     """Deterministic surface samples, uniform by area.
 
     Faces are drawn with probability proportional to their area (a ``torch.Generator`` seeded
@@ -276,9 +277,11 @@ def sample_surface(
         labels: (V,) segment label of each vertex.
         n: number of samples N.
         seed: random seed.
+        weights: (V, K) per-vertex values (skin weights), optional: also returned, interpolated
+            barycentrically at the samples.
 
     Returns:
-        points (N, 3), normals (N, 3) and labels (N,) (int64).
+        points (N, 3), normals (N, 3) and labels (N,) (int64); with ``weights`` also (N, K).
     """
     check_shape(vertices, ["V", "3"], "vertices")
     check_shape(faces, ["F", "3"], "faces")
@@ -301,7 +304,10 @@ def sample_surface(
     normals = cross[face_idx] / double_area[face_idx].clamp_min(1e-20).unsqueeze(-1)
     corner = bary.argmax(-1)
     point_labels = labels.long()[f[face_idx, corner]]
-    return points, normals, point_labels
+    if weights is None:
+        return points, normals, point_labels
+    w = weights[f[face_idx]]  # (N, 3, K)
+    return points, normals, point_labels, (bary.to(w.dtype).unsqueeze(-1) * w).sum(-2)
 
 
 class ArticulatedModel(nn.Module):
