@@ -86,6 +86,21 @@ def _walking(T: int, yaw: float = 0.5):
     return R, root
 
 
+def _random_problem(body, B: int, binary_weights: bool):
+    """Poses with broken joints (non-zero joint residuals), random pairs and joint weights."""
+    M = body.points.shape[0]
+    g = torch.Generator().manual_seed(0)
+    poses = _random_pose(body, B, seed=1, spread=0.4)
+    poses = apply_increment(poses, 0.05 * torch.randn(B, S, 6, generator=g, dtype=F64), torch.zeros(B, S, 3, dtype=F64))
+    P = M + 50
+    src = torch.randint(0, M, (B, P), generator=g)
+    tgt = torch.randn(B, P, 3, generator=g, dtype=F64)
+    weight = (torch.rand(B, P, generator=g) > 0.2).to(F64) if binary_weights else torch.rand(B, P, generator=g, dtype=F64)
+    corr = Correspondences(src=src, tgt=tgt, weight=weight, dist=torch.zeros(B, P, dtype=F64))
+    jw = torch.rand(NUM_JOINTS, generator=g, dtype=F64) * 10
+    return poses, corr, jw
+
+
 # ----------------------------------------------------------------------------------------------
 
 
@@ -98,19 +113,8 @@ def test_forward_kinematics_joints_agree():
 
 def test_analytic_jacobian_matches_jacrev():
     body = procedural_body(400, seed=3)
-    B, M = 2, body.points.shape[0]
-    g = torch.Generator().manual_seed(0)
-    poses = _random_pose(body, B, seed=1, spread=0.4)
-    # Break the joints so the joint residuals are non-zero.
-    poses = apply_increment(poses, 0.05 * torch.randn(B, S, 6, generator=g, dtype=F64), torch.zeros(B, S, 3, dtype=F64))
-    P = M + 50
-    corr = Correspondences(
-        src=torch.randint(0, M, (B, P), generator=g),
-        tgt=torch.randn(B, P, 3, generator=g, dtype=F64),
-        weight=(torch.rand(B, P, generator=g) > 0.2).to(F64),
-        dist=torch.zeros(B, P, dtype=F64),
-    )
-    jw = torch.rand(NUM_JOINTS, generator=g, dtype=F64) * 10
+    B = 2
+    poses, corr, jw = _random_problem(body, B, binary_weights=True)
     args = (body.points, body.labels, corr, body.joints, None, 2.0, jw)
 
     def f(delta):
@@ -157,18 +161,8 @@ def test_skinned_normal_equations_match_jacrev():
     body = procedural_body(400, seed=3)
     blend, W = _skinned(body)
     assert (blend[1] > 0.1).sum() > 40  # enough blended points to matter
-    B, M = 2, body.points.shape[0]
-    g = torch.Generator().manual_seed(0)
-    poses = _random_pose(body, B, seed=1, spread=0.4)
-    poses = apply_increment(poses, 0.05 * torch.randn(B, S, 6, generator=g, dtype=F64), torch.zeros(B, S, 3, dtype=F64))
-    P = M + 50
-    corr = Correspondences(
-        src=torch.randint(0, M, (B, P), generator=g),
-        tgt=torch.randn(B, P, 3, generator=g, dtype=F64),
-        weight=torch.rand(B, P, generator=g, dtype=F64),
-        dist=torch.zeros(B, P, dtype=F64),
-    )
-    jw = torch.rand(NUM_JOINTS, generator=g, dtype=F64) * 10
+    B = 2
+    poses, corr, jw = _random_problem(body, B, binary_weights=False)
     cen = segment_centroids(body.points, body.labels)
     centers = torch.einsum("bsij,sj->bsi", poses[..., :3, :3], cen) + poses[..., :3, 3]
     w_H = 2.0
