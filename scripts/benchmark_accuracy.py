@@ -83,7 +83,7 @@ HARD_JOINT_CELLS = ((8, "clean"),)
 JOINT_OFFSET_STD = 0.015
 #: Seconds of each motion covered by the frames (fps = frames / span unless --fps is given):
 #: one gait stride, one squat repetition, the whole throw, the whole turn, two jacks.
-MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "jacks": 2.4, "rom": 6.0, "stand": 1.0}
+MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "jacks": 2.4, "lunge": 4.0, "rom": 6.0, "stand": 1.0}
 
 DEFAULT_FRAMES = 30
 DEFAULT_SIZE = (480, 360)  # the demo's size; --size 640x480 for finer silhouettes
@@ -416,6 +416,7 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
         return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
 
     first = records[0] if records else {}
+    grid_motions = {r.get("motion") for r in records}
     L = ["# Accuracy benchmark (synthetic)", "",
          "Every row is the whole pipeline (background subtraction of rendered colour frames -> visual hull -> "
          "model selection -> soft-joint articulated ICP -> joint centres and angles) compared with the "
@@ -439,7 +440,7 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
          "## Settings", "",
          f"- frames per cell: {first.get('frames', '–')}, image size: "
          f"{'x'.join(map(str, first.get('size', []))) or '–'}, fps: frames / motion span "
-         f"({', '.join(f'{k} {v} s' for k, v in MOTION_SPAN_S.items() if k != 'stand')}) unless set",
+         f"({', '.join(f'{k} {v} s' for k, v in MOTION_SPAN_S.items() if k in grid_motions)}) unless set",
          f"- cameras: ring of radius {RIG['radius']} m at {RIG['height']} m, looking at {RIG['target_height']} m",
          "- noise: clean = none; noisy = preset `mild` (sensor σ 2 grey levels, calibration 0.1° / 2 mm / 0.2 % "
          "focal, 5 mm clothing, floor shadow 0.3)",

@@ -309,6 +309,25 @@ class TestMotions:
         assert float((pelvis - pelvis[0]).norm(dim=-1).max()) < 0.02
         assert torch.allclose(J[36], J[0], atol=1e-6)
 
+    def test_lunge_flexes_both_knees_deeply_with_the_feet_planted(self, anny):
+        m = motions.ground(motions.lunge(41, 20.0, period=2.0), anny)
+        a = m.angles
+        bottom = 20  # t = 1 s, half a period
+        assert float(a["left_knee"][bottom, 0]) == pytest.approx(95.0)
+        assert float(a["right_knee"][bottom, 0]) == pytest.approx(95.0)
+        assert float(a["left_hip"][bottom, 0]) == pytest.approx(80.0)
+        assert float(a["right_hip"][0, 0]) == pytest.approx(-20.0)  # the rear leg behind at the top
+        poses = anny.forward_kinematics(m.local_rotations, m.root_translation)
+        J = anny.posed_joints(poses)
+        ji = names.JOINT_INDEX
+        ank = J[:, [ji["left_ankle"], ji["right_ankle"]], :2].mean(1)
+        assert float((ank - ank[0]).norm(dim=-1).max()) < 1e-9  # contact "feet": the ankles' midpoint stays
+        # the front foot is ahead of the rear one (a stride), and the pelvis goes down at the bottom
+        assert float(J[0, ji["left_ankle"], 0] - J[0, ji["right_ankle"], 0]) > 0.3
+        assert float(poses[0, 0, 2, 3] - poses[bottom, 0, 2, 3]) > 0.15
+        with pytest.raises(ConfigError, match="front"):
+            motions.lunge(5, front="middle")
+
     def test_rom_turns_every_joint_about_two_axes(self):
         # a joint centre is identifiable from the motion only if it rotates about more than one
         # axis: the rotation vectors of every joint's local rotation must span at least a plane

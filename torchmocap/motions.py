@@ -42,6 +42,7 @@ __all__ = [
     "throw",
     "turn",
     "jacks",
+    "lunge",
     "rom",
     "stand",
     "MOTIONS",
@@ -460,6 +461,49 @@ def jacks(
     return b.build("jacks", "floor")
 
 
+def lunge(
+    T: int,
+    fps: float = 60.0,
+    period: float = 2.0,
+    front: str = "left",
+    arm_adduction_deg: float = 35.0,
+) -> Motion:
+    """Static lunges (split squats): feet planted in a split stance, the body lowered and raised.
+
+    Each repetition (``period`` seconds) goes from the stance (front hip 25°, rear hip −20°, both
+    knees at 5°) to the bottom: the front hip at 80° and knee at 95°, the rear thigh near vertical
+    (hip 5°) with its knee at 95°, the rear ankle plantar-flexed onto the toes. Deep flexion of
+    both knees and one hip, as in a squat, but asymmetric and in a stride.
+
+    Args:
+        T: number of frames.
+        fps: frames per second.
+        period: seconds per repetition.
+        front: the leg in front, ``"left"`` or ``"right"``.
+        arm_adduction_deg: shoulder adduction bringing the arms down from the rest A-pose.
+
+    Returns:
+        a :class:`Motion` with contact ``"feet"`` (both feet planted).
+    """
+    if front not in ("left", "right"):
+        raise ConfigError(f"lunge: front must be 'left' or 'right', got {front!r}")
+    rear = "right" if front == "left" else "left"
+    b = _Builder(T, fps)
+    p = 0.5 * (1 - np.cos(2 * np.pi * b.t / period))  # 0 stance .. 1 bottom
+    b.set(f"{front}_hip", 25.0 + 55.0 * p, 0.0, 0.0)
+    b.set(f"{front}_knee", 5.0 + 90.0 * p, 0.0, 0.0)
+    b.set(f"{front}_ankle", 25.0 * p, 0.0, 0.0)
+    b.set(f"{rear}_hip", -20.0 + 25.0 * p, 0.0, 0.0)
+    b.set(f"{rear}_knee", 5.0 + 90.0 * p, 0.0, 0.0)
+    b.set(f"{rear}_ankle", -25.0 * p, 0.0, 0.0)
+    for side in ("left", "right"):
+        b.set(f"{side}_shoulder", 10.0 * p, arm_adduction_deg, 0.0)
+        b.set(f"{side}_elbow", 15.0, 0.0, 0.0)
+    b.set("pelvis", 5.0 + 5.0 * p, 0.0, 0.0)
+    b.set("lumbar", -5.0 * p, 0.0, 0.0)
+    return b.build("lunge", "feet")
+
+
 def rom(
     T: int,
     fps: float = 60.0,
@@ -528,6 +572,7 @@ MOTIONS: dict[str, Callable[..., Motion]] = {
     "throw": throw,
     "turn": turn,
     "jacks": jacks,
+    "lunge": lunge,
     "rom": rom,
     "stand": stand,
 }
