@@ -522,9 +522,9 @@ class Pipeline:
         their skinning (:meth:`model_blend`; None unless ``icp.skinning``).
 
         Only faces whose three vertices have a skin weight of at least ``body.min_skin_weight`` on
-        the face's segment are sampled: near the joints the skin blends between segments, so a
-        rigid segment cannot follow it (this is what the soft joints are for, not the points).
-        A segment keeps at least its most rigid half of faces whatever the threshold.
+        the face's segment are sampled (0, the default, samples the whole surface): near the joints
+        the skin blends between segments, which rigid points (``icp.skinning: false``) cannot
+        follow. A segment keeps at least its most rigid half of faces whatever the threshold.
         """
         from .body.model import sample_surface
 
