@@ -557,7 +557,7 @@ class _Model:
                 G[labels, :, col] *= (1.0 - b_w)[:, None]
                 G.index_put_((b_seg[:, None].expand(-1, 4), torch.arange(4, device=dev)[None].expand(M, -1),
                               col[:, None].expand(-1, 4)), vh[col] * b_w[:, None], accumulate=True)
-            self.a_w, self.b_w, self.b_seg = 1.0 - b_w, b_w, b_seg
+            self.a_w, self.b_w = 1.0 - b_w, b_w
             # pairs of segments that share points: one group per (first, second), K = rigid points
             mixed = b_w > 0
             key = torch.where(mixed, labels * S + b_seg, torch.full_like(labels, S * S))
@@ -568,6 +568,8 @@ class _Model:
             ka, kb = uk[real] // S, uk[real] % S
             eyeS = torch.eye(S, dtype=f64, device=dev)
             self.b_Ea, self.b_Eb = eyeS[ka], eyeS[kb]  # (K, S) one-hot
+            # group -> second segment, the rigid group's row zero (its w = 0 adds nothing)
+            self.b_Gb = torch.cat([self.b_Eb, torch.zeros(1, S, dtype=f64, device=dev)])  # (K + 1, S)
         self.G = G.view(4 * S, C)
         o = [0]
         for v, _, _ in parts:
@@ -699,24 +701,24 @@ def _blend_eq(m: _Model, Y, src, e, pw, wa, da):
     B, S, P = e.shape[0], m.S, e.shape[2]
     f64 = e.dtype
     flat = src.reshape(-1)
+    K = m.b_groups
     wb = m.b_w.index_select(0, flat).reshape(B, 1, P)
     idx = src[:, None, :].expand(-1, 3, -1)
     db = torch.gather(Y[:, :, m.s_d2], 2, idx)  # (B, 3, P)
     Xb = torch.cat([wb, db * wb, e], 1)
-    F = Xb.index_select(1, m.fi) * (Xb * pw[:, None, :]).index_select(1, m.fk)
-    seg = m.b_seg.index_select(0, flat).reshape(B, P, 1)
-    OH = torch.zeros(B, P, S, dtype=f64, device=e.device).scatter_(2, seg, 1.0)
-    out = m.L @ (F @ OH)
+    F = Xb.index_select(1, m.fi) * (Xb * pw[:, None, :]).index_select(1, m.fk)  # (B, 22, P)
+    w = pw[:, None, :] * wa * wb  # (B, 1, P): (1 - w) w
+    wda = w * da
+    feats = torch.cat([F, w, wda, w * db, (wda[:, :, None, :] * db[:, None, :, :]).reshape(B, 9, P)], 1)
+    # one pass over the pairs: sums per (first, second) group; the second segment's sums follow
+    gid = m.b_gid.index_select(0, flat).reshape(B, P, 1)
+    OHg = torch.zeros(B, P, K + 1, dtype=f64, device=e.device).scatter_(2, gid, 1.0)
+    sums = feats @ OHg  # (B, 22 + 16, K + 1)
+    out = m.L @ (sums[:, :22] @ m.b_Gb)
     H = (out[:, :36].transpose(1, 2).reshape(B, S, 6, 1, 6) * m.eyeS).reshape(B, 6 * S, 6 * S)
     g = out[:, 36:42].transpose(1, 2).reshape(B, 6 * S)
-    K = m.b_groups
     if K:
-        w = pw[:, None, :] * wa * wb  # (B, 1, P): (1 - w) w
-        wda = w * da
-        feats = torch.cat([w, wda, w * db, (wda[:, :, None, :] * db[:, None, :, :]).reshape(B, 9, P)], 1)
-        gid = m.b_gid.index_select(0, flat).reshape(B, P, 1)
-        OHg = torch.zeros(B, P, K + 1, dtype=f64, device=e.device).scatter_(2, gid, 1.0)
-        sums = (feats @ OHg)[..., :K].transpose(1, 2)  # (B, K, 16)
+        sums = sums[:, 22:, :K].transpose(1, 2)  # (B, K, 16)
         sw, sa, sb = sums[..., 0], sums[..., 1:4], sums[..., 4:7]
         sab = sums[..., 7:16].reshape(B, K, 3, 3)  # sum w d_a d_b^T
         eye3 = torch.eye(3, dtype=f64, device=e.device)
