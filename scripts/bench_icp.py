@@ -2,7 +2,7 @@
 
 The reference (baseline) is what one writes first: per frame and per iteration, rebuild a
 scipy k-d tree on the hull, query it, form the dense (3M + 3J) x 90 Jacobian
-(:func:`torchmocap.icp.jacobian`), and solve its normal equations. Both run the same number of
+(:func:`torchmocap.track.icp.jacobian`), and solve its normal equations. Both run the same number of
 iterations (convergence tests off) on the same data, in the same run, so the ratio is fair.
 
 Usage::
@@ -23,8 +23,8 @@ import roma
 import torch
 
 from torchmocap.utils import torch_threads
-from torchmocap.correspondence import Correspondences
-from torchmocap.icp import (
+from torchmocap.track.correspond import Correspondences
+from torchmocap.track.icp import (
     ICPOptions,
     apply_increment,
     forward_kinematics,

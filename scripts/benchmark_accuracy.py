@@ -6,13 +6,13 @@ with soft joints. It is split once, here, before any tuning, into a TUNING part 
 motions one may look at while choosing parameters) and a HELD-OUT part (other subjects, other
 motions, reported as their own rows). Everything is seeded; a cell is fully defined by its name.
 
-Protocol of one cell (reusing :mod:`torchmocap.synth`, :class:`torchmocap.pipeline.Pipeline` and
-:mod:`torchmocap.evaluate`, nothing re-implemented):
+Protocol of one cell (reusing :mod:`torchmocap.synthetic.synth`, :class:`torchmocap.pipeline.Pipeline` and
+:mod:`torchmocap.analysis.evaluate`, nothing re-implemented):
 
 1. The subject is repository model ``i`` given its own kinematic chain
-   (:func:`torchmocap.synth.subject_with_own_chain`, joint centres displaced by
+   (:func:`torchmocap.synthetic.synth.subject_with_own_chain`, joint centres displaced by
    N(0, :data:`JOINT_OFFSET_STD`²) per axis) and, in noisy cells, loose clothing.
-2. It performs the motion in front of a ring of cameras; :func:`torchmocap.synth.synthesize`
+2. It performs the motion in front of a ring of cameras; :func:`torchmocap.synthetic.synth.synthesize`
    writes colour frames and empty plates (no masks) into ``out/captures/<capture>``.
 3. The pipeline runs on a copy of the repository WITHOUT model ``i`` (:func:`repository_without`),
    so the tracked model is always a different body, with background subtraction
@@ -73,7 +73,7 @@ SPLITS = {"tuning": (TUNING_SUBJECTS, TUNING_MOTIONS), "heldout": (HELDOUT_SUBJE
 CAMERAS = (4, 8)
 NOISES = ("clean", "noisy")
 #: Noise levels: clean = no imperfection at all; noisy = the ``mild`` preset of
-#: :meth:`torchmocap.synth.NoiseOptions.parse` (sensor noise, calibration errors, 5 mm clothing,
+#: :meth:`torchmocap.synthetic.synth.NoiseOptions.parse` (sensor noise, calibration errors, 5 mm clothing,
 #: floor shadow; segmentation blobs only affect written masks, which are not written here).
 NOISE_PRESETS = {"clean": "none", "noisy": "mild"}
 #: Hard-joint rows are added for these (cameras, noise) cells.
@@ -185,7 +185,7 @@ def repository_without(repo: Repository, exclude: Iterable[int]) -> tuple[Reposi
 
 # --------------------------------------------------------------------------- one cell
 def _noise(cell: Cell):
-    from torchmocap.synth import NoiseOptions
+    from torchmocap.synthetic.synth import NoiseOptions
 
     return NoiseOptions.parse(NOISE_PRESETS[cell.noise])
 
@@ -213,8 +213,8 @@ def make_capture(cell: Cell, out: Path, repo: Repository, reuse: bool = True) ->
         (capture folder, subject info, synthesis seconds; 0 when reused).
     """
     from torchmocap.cameras import ring_rig
-    from torchmocap.motions import get_motion
-    from torchmocap.synth import subject_with_own_chain, synthesize
+    from torchmocap.synthetic.motions import get_motion
+    from torchmocap.synthetic.synth import subject_with_own_chain, synthesize
 
     folder = out / "captures" / cell.capture_name
     subject = subject_with_own_chain(repo.model(cell.subject).double(), JOINT_OFFSET_STD, seed=cell.subject)
@@ -360,7 +360,7 @@ def _write_json(path: Path, records: list[dict]) -> None:
 
 OFFSET_KEYS = ("knee_flexion_offset_deg", "knee_flexion_error_offset_removed_deg",
                "knee_adduction_offset_deg", "knee_adduction_error_offset_removed_deg")
-"""Each knee's constant angle offset and the error without it (:func:`torchmocap.evaluate.evaluate_arrays`)."""
+"""Each knee's constant angle offset and the error without it (:func:`torchmocap.analysis.evaluate.evaluate_arrays`)."""
 
 
 def _pm(d: Optional[dict], fmt: str = "{:.1f}") -> str:
@@ -423,7 +423,7 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
          "known truth of a synthetic capture.", "",
          "**What the subject is, honestly.** Each subject is a repository body model given its own kinematic "
          f"chain: its 14 joint centres are displaced by N(0, ({JOINT_OFFSET_STD * 1000:.0f} mm)²) per axis "
-         "(`torchmocap.synth.subject_with_own_chain`) and its anatomical frames rebuilt from them; in noisy "
+         "(`torchmocap.synthetic.synth.subject_with_own_chain`) and its anatomical frames rebuilt from them; in noisy "
          "cells it also wears 5 mm of loose clothing. The pipeline selects from the repository *without* the "
          "subject's source model, so the tracked model is always a different body with a different chain. "
          "Still, that body comes from the same shape space (anny), mesh topology and skinning as the "

@@ -99,7 +99,7 @@ def compose(run: Path, capture: Path, cams: Sequence[str], tile_height: int = TI
     import cv2
 
     from torchmocap.calibration import read_calibration
-    from torchmocap.synth import read_ground_truth
+    from torchmocap.synthetic.synth import read_ground_truth
 
     rig = read_calibration(capture / "calibration.toml")
     names_ = list(rig.names)

@@ -1,7 +1,7 @@
 """How much of a benchmark cell's joint error is the subject's own kinematic chain?
 
 A benchmark subject (``scripts/benchmark_accuracy.py``) is a repository body whose 14 joints were
-displaced (``torchmocap.synth.subject_with_own_chain``); the pipeline tracks a different body of
+displaced (``torchmocap.synthetic.synth.subject_with_own_chain``); the pipeline tracks a different body of
 the repository, with that body's joints. This script tracks one synthetic capture twice with the
 pipeline's own stages (silhouettes, hull, tracker; the same config) but with the subject's
 *source* body instead of the selected one:
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     from torchmocap.errors import TorchmocapError
     from torchmocap.io.csv import read_joint_centers_csv
     from torchmocap.pipeline import Pipeline
-    from torchmocap.synth import copy_model, pseudo_landmarks
+    from torchmocap.synthetic.synth import copy_model, pseudo_landmarks
     from torchmocap.utils import torch_threads
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -52,8 +52,8 @@ def tuning_cells(frames: int, cameras: int, noises: tuple[str, ...]) -> list:
 def render_cells(out: Path, frames: int, cameras: int, noises: tuple[str, ...]) -> list[tuple[str, Path]]:
     """Render each tuning cell with exact masks (reused when complete); (capture name, folder)."""
     from torchmocap.cameras import ring_rig
-    from torchmocap.motions import get_motion
-    from torchmocap.synth import NoiseOptions, subject_with_own_chain, synthesize
+    from torchmocap.synthetic.motions import get_motion
+    from torchmocap.synthetic.synth import NoiseOptions, subject_with_own_chain, synthesize
 
     repo = load_repository()
     done = []

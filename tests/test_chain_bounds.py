@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmocap import motions, synth
+from torchmocap.synthetic import motions, synth
 from torchmocap.body import load_repository
 from torchmocap.cameras import ring_rig
 

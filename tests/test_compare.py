@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchmocap.compare import (agreement, cli_compare, compare_run, estimate_offset, lag_correlation, load_joint_map,
+from torchmocap.analysis.compare import (agreement, cli_compare, compare_run, estimate_offset, lag_correlation, load_joint_map,
                                 resample)
 from torchmocap.errors import TorchmocapError
 from torchmocap.io.c3d import read_c3d, write_c3d

@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from torchmocap.correspondence import NN_BACKENDS, find_correspondences, make_nn
+from torchmocap.track.correspond import NN_BACKENDS, find_correspondences, make_nn
 from torchmocap.errors import ConfigError, ShapeError
 
 F64 = torch.float64

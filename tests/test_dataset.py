@@ -16,8 +16,8 @@ from torchmocap.utils import torch_threads
 def capture(tmp_path_factory):
     from torchmocap.body import load_repository
     from torchmocap.cameras import ring_rig
-    from torchmocap.motions import get_motion
-    from torchmocap.synth import synthesize
+    from torchmocap.synthetic.motions import get_motion
+    from torchmocap.synthetic.synth import synthesize
 
     out = tmp_path_factory.mktemp("ds") / "capture"
     with torch_threads(1):

@@ -9,7 +9,7 @@ import pytest
 
 from torchmocap import names
 from torchmocap.errors import TorchmocapError
-from torchmocap.evaluate import cli_evaluate, cmc, evaluate_arrays, read_truth
+from torchmocap.analysis.evaluate import cli_evaluate, cmc, evaluate_arrays, read_truth
 from torchmocap.io.csv import write_angles_csv, write_joint_centers_csv
 
 ANGLE_JOINTS = ("left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle")

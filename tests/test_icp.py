@@ -8,9 +8,9 @@ import roma
 import torch
 
 from torchmocap.utils import torch_threads
-from torchmocap.correspondence import Correspondences
+from torchmocap.track.correspond import Correspondences
 from torchmocap.errors import ConfigError, ShapeError
-from torchmocap.icp import (
+from torchmocap.track.icp import (
     ICPOptions,
     anchor_terms,
     Tracker,
@@ -292,7 +292,7 @@ def _ray_cast_masks(poses: torch.Tensor, rig) -> torch.Tensor:
     """(T, C, H, W) exact masks of the posed ellipsoid body of ``procedural_body`` (scale 1):
     each pixel centre's ray is intersected with every segment's ellipsoid (an independent,
     analytic renderer)."""
-    from torchmocap.icp import procedural_ellipsoids
+    from torchmocap.track.icp import procedural_ellipsoids
 
     c0, R0, semi = procedural_ellipsoids()
     W, H = int(rig.sizes[0, 0]), int(rig.sizes[0, 1])
@@ -641,7 +641,7 @@ def test_backends_give_the_same_solution():
         for nn in ("kdtree", "brute", "voxel")
     }
     torch.testing.assert_close(sols["brute"].poses, sols["kdtree"].poses, atol=1e-9, rtol=0)
-    # The voxel grid's neighbours are approximate (see torchmocap.correspondence): close fits.
+    # The voxel grid's neighbours are approximate (see torchmocap.track.correspond): close fits.
     jv = joint_predictions(sols["voxel"].poses, body.joints)[0]
     jk = joint_predictions(sols["kdtree"].poses, body.joints)[0]
     print(f"voxel vs kdtree: joints {(jv - jk).norm(dim=-1).mean() * 1000:.2f} mm, rms {sols['voxel'].rms.item():.4f} vs {sols['kdtree'].rms.item():.4f}")
@@ -718,7 +718,7 @@ def test_functional_joints_find_a_ball_joint_and_a_hinge_axis():
     found wherever the model put it; for a hinge (the right knee, turned about one axis) the
     motion fixes only the two directions across the axis, and the prior keeps the model's value
     along it."""
-    from torchmocap.icp import functional_joints
+    from torchmocap.track.icp import functional_joints
     from torchmocap.names import JOINT_INDEX, JOINT_PAIRS
 
     g = torch.Generator().manual_seed(4)

@@ -45,8 +45,8 @@ def run_cli(argv) -> int:
 def capture(tmp_path_factory) -> Path:
     from torchmocap.body import load_repository
     from torchmocap.cameras import ring_rig
-    from torchmocap.motions import get_motion
-    from torchmocap.synth import subject_with_own_chain, synthesize
+    from torchmocap.synthetic.motions import get_motion
+    from torchmocap.synthetic.synth import subject_with_own_chain, synthesize
 
     out = tmp_path_factory.mktemp("pipeline") / "capture"
     subject = subject_with_own_chain(load_repository().model(0).double(), 0.01)

@@ -12,7 +12,7 @@ import pytest
 import roma
 import torch
 
-from torchmocap import init_pose as IP
+from torchmocap.track import init_pose as IP
 from torchmocap import names
 from torchmocap.cameras import ring_rig
 
@@ -78,7 +78,7 @@ def test_triangulation_needs_two_views():
 
 
 def _rest_joints() -> torch.Tensor:
-    from torchmocap.icp import procedural_body
+    from torchmocap.track.icp import procedural_body
 
     return procedural_body(dtype=F64).joints
 

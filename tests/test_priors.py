@@ -1,4 +1,4 @@
-"""Soft hinges (torchmocap.priors): the block normal equations against jacrev, and the geometry."""
+"""Soft hinges (torchmocap.track.priors): the block normal equations against jacrev, and the geometry."""
 from __future__ import annotations
 
 import math
@@ -6,9 +6,9 @@ import math
 import roma
 import torch
 
-from torchmocap.icp import apply_increment, segment_centroids, procedural_body
+from torchmocap.track.icp import apply_increment, segment_centroids, procedural_body
 from torchmocap.names import NUM_SEGMENTS, SEGMENT_INDEX
-from torchmocap.priors import hinge_angles, hinge_cost, hinge_terms
+from torchmocap.track.priors import hinge_angles, hinge_cost, hinge_terms
 
 F64 = torch.float64
 S = NUM_SEGMENTS
@@ -137,7 +137,7 @@ def test_pipeline_wrist_spring_holds_the_whole_hand_rotation():
 def test_limit_normal_equations_match_jacrev():
     """The joint-limit term's J^T J, J^T r and cost against jacrev of its residual
     ``sqrt(w) max(0, c - (R_p a) . (R_d b))``, with one limit active and one not."""
-    from torchmocap.priors import limit_cost, limit_terms
+    from torchmocap.track.priors import limit_cost, limit_terms
 
     body = procedural_body(300)
     B = 2
@@ -178,10 +178,10 @@ def test_pipeline_limits_follow_the_kinematic_flexion_angle():
     decomposition's small ab/adduction when the two rest frames differ, as at the elbow)."""
     from torchmocap.body import load_repository
     from torchmocap.config import load_config
-    from torchmocap.icp import forward_kinematics
+    from torchmocap.track.icp import forward_kinematics
     from torchmocap.kinematics import angles_from_poses
     from torchmocap.pipeline import Pipeline
-    from torchmocap.priors import limit_cost
+    from torchmocap.track.priors import limit_cost
 
     model = load_repository().model(0).to(dtype=F64)
     cfg = load_config(None, ["icp.limit_weight=4", "icp.knee_min_flexion_deg=-5", "icp.elbow_min_flexion_deg=2"])

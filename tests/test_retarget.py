@@ -1,4 +1,4 @@
-"""Retargeting BVH motion onto the body model (torchmocap.retarget).
+"""Retargeting BVH motion onto the body model (torchmocap.synthetic.retarget).
 
 References: a round trip through our own BVH writer (exact local rotations and root path, no
 data needed); the CMU walk's own bone geometry (knee flexion = angle between thigh and shank
@@ -18,8 +18,8 @@ from torchmocap.body import load_repository
 from torchmocap.errors import ConfigError, TorchmocapError
 from torchmocap.io.bvh import bvh_forward_kinematics, read_bvh, write_bvh
 from torchmocap.kinematics import joint_angles, segment_frames
-from torchmocap.motions import Motion, gait, ground
-from torchmocap.retarget import bvh_motion, resample_motion, retarget_bvh, world_to_local
+from torchmocap.synthetic.motions import Motion, gait, ground
+from torchmocap.synthetic.retarget import bvh_motion, resample_motion, retarget_bvh, world_to_local
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CMU = SHARED / "mocap" / "cmu_12_01_walk.bvh"

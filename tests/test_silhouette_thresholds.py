@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchmocap import motions, synth
+from torchmocap.synthetic import motions, synth
 from torchmocap.cameras import ring_rig
 from torchmocap.capture import Capture
 from torchmocap.silhouettes import SilhouetteParams, subtract_background

@@ -13,7 +13,8 @@ import torch
 import trimesh
 
 from torchmocap.utils import torch_threads
-from torchmocap import kinematics, motions, names, render, synth
+from torchmocap import kinematics, names, render
+from torchmocap.synthetic import motions, synth
 from torchmocap.cameras import CameraRig, ring_rig
 from torchmocap.errors import ConfigError, ShapeError
 

@@ -43,14 +43,14 @@ def _cmd_run(a: argparse.Namespace) -> int:
 
 
 def _cmd_synth(a: argparse.Namespace) -> int:
-    from .synth import cli_synth
+    from .synthetic.synth import cli_synth
 
     cli_synth(a)
     return 0
 
 
 def _cmd_evaluate(a: argparse.Namespace) -> int:
-    from .evaluate import cli_evaluate
+    from .analysis.evaluate import cli_evaluate
 
     return cli_evaluate(run=a.run, truth=a.truth, out=a.out)
 
@@ -68,7 +68,7 @@ def _cmd_calib_show(a: argparse.Namespace) -> int:
 
 
 def _cmd_compare(a: argparse.Namespace) -> int:
-    from .compare import cli_compare
+    from .analysis.compare import cli_compare
 
     return cli_compare(a.run, a.reference, a.map, a.out, offset_s=a.offset, max_offset_s=a.max_offset,
                        align_space=a.align)
@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("synth", help="write a synthetic capture folder with ground truth")
-    from .synth import add_synth_arguments
+    from .synthetic.synth import add_synth_arguments
 
     add_synth_arguments(s)
     s.set_defaults(func=_cmd_synth)

@@ -148,7 +148,7 @@ class ICPConfig:
     pose (per rad², in units of one point pair; 0: off). It holds the twist of limbs that the
     surface leaves free, which otherwise flips and makes joint angles jump."""
     knee_hinge_weight: float = 20.0
-    """Weight of a soft hinge at each knee (:mod:`torchmocap.priors`): thigh and shank must turn
+    """Weight of a soft hinge at each knee (:mod:`torchmocap.track.priors`): thigh and shank must turn
     the knee's flexion axis (the thigh's medio-lateral axis) alike, which leaves flexion free and
     holds the shank's ab/adduction and twist against the thigh that the surface leaves loose
     (in units of one point pair per squared unit-vector difference; 0: off)."""
@@ -168,7 +168,7 @@ class ICPConfig:
     limit_weight: float = 0.0
     """Weight of one-sided flexion limits at the knees and elbows: a joint flexed less than
     ``knee_min_flexion_deg`` / ``elbow_min_flexion_deg`` (over-extended) costs
-    ``w (sin(min) - sin(flexion))^2`` (:func:`torchmocap.priors.limit_cost`; in units of one
+    ``w (sin(min) - sin(flexion))^2`` (:func:`torchmocap.track.priors.limit_cost`; in units of one
     point pair; 0: off). Off: on the benchmark's tuning cells 20 / 100 / 1000 gave 42.4 / 38.8 /
     43.9 mm against 38.7 with 8 cameras and 76.0 / 77.8 / 88.0 against 77.0 with 4 (a first-frame knee bent
     -57 deg the wrong way was held at +14 deg, but the error did not fall)."""

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import torch
 
 from .cameras import CameraRig
-from .correspondence import Correspondences
+from .track.correspond import Correspondences
 from .errors import check_shape
 
 
@@ -227,7 +227,7 @@ def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: Conto
             them (every iteration of a solve); default computed here.
 
     Returns:
-        :class:`~torchmocap.correspondence.Correspondences` with P = R pairs (weight 0 on
+        :class:`~torchmocap.track.correspond.Correspondences` with P = R pairs (weight 0 on
         padding, rejected and unmatched rays; ``dist`` inf where unmatched).
     """
     B, M = points.shape[:2]

@@ -3,7 +3,7 @@
 The example needs no extra: a subject is taken from the shipped body repository and given its own
 kinematic chain (joint centres displaced by 1.5 cm, so that no repository model matches it
 exactly), it walks (the procedural gait) in front of a ring of cameras, and
-:func:`torchmocap.synth.synthesize` renders shaded colour frames over a textured background plus
+:func:`torchmocap.synthetic.synth.synthesize` renders shaded colour frames over a textured background plus
 the empty plates. The pipeline then runs from the colour frames on: background subtraction,
 carving, model selection by stature and volume, soft-joint ICP, kinematics, the run folder.
 The summary compares the joint centres and knee angles with the subject's known truth.
@@ -29,10 +29,10 @@ def run_demo(out: str | Path = "runs/demo", overwrite: bool = True, device: str 
     """Synthesise the example into ``out/capture``, track it into ``out``, print a summary."""
     from .body import load_repository
     from .cameras import ring_rig
-    from .motions import get_motion
+    from .synthetic.motions import get_motion
     from .outputs import print_summary
     from .pipeline import Pipeline
-    from .synth import NoiseOptions, subject_with_own_chain, synthesize
+    from .synthetic.synth import NoiseOptions, subject_with_own_chain, synthesize
 
     out = Path(out)
     T = frames or DEMO_FRAMES

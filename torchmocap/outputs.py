@@ -198,7 +198,7 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
     rep["overlays"] = [str(p.relative_to(out)) for p in overlays]
     truth_angles = None
     if truth is not None:
-        from .evaluate import evaluate_arrays, read_truth
+        from .analysis.evaluate import evaluate_arrays, read_truth
 
         tr = read_truth(truth)
         frames = np.asarray(rep["frames"])

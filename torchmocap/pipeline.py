@@ -243,7 +243,7 @@ class Pipeline:
             RMS in pixels before and after), or None when ``calibration.refine`` is ``none``.
         """
         from .calibration.refine import landmark_correspondences, refine_rotations
-        from .init_pose import detect_landmarks_sequence
+        from .track.init_pose import detect_landmarks_sequence
 
         c = self.config.calibration
         if c.refine == "none":
@@ -498,7 +498,7 @@ class Pipeline:
 
     # ------------------------------------------------------------------ tracking
     def tracker_options(self):
-        from .icp import ICPOptions, TrackerOptions
+        from .track.icp import ICPOptions, TrackerOptions
 
         c = self.config.icp
         icp = ICPOptions(w_H=c.w_point, w_G=c.w_joint, ray_weight=c.silhouette_weight,
@@ -549,7 +549,7 @@ class Pipeline:
 
     def model_blend(self, lab, pw):
         """``icp.skinning``: each point's second-heaviest segment and its share of the two
-        heaviest weights, ``(second (M,), w (M,))`` for :func:`~torchmocap.icp.solve_pose`'s
+        heaviest weights, ``(second (M,), w (M,))`` for :func:`~torchmocap.track.icp.solve_pose`'s
         ``blend`` (w = 0 where the point is rigid), or None when skinning is off."""
         if not self.config.icp.skinning:
             return None
@@ -564,7 +564,7 @@ class Pipeline:
     def landmark_inputs(self, model, hulls: HullSequence, rig: CameraRig):
         """Start poses (T, S, 4, 4), observed joints (T, J, 3) and anchor weights (T, J) from the
         segmenter's landmarks (``icp.init=landmarks``), and the warnings of the triangulation."""
-        from .init_pose import sequence_from_landmarks
+        from .track.init_pose import sequence_from_landmarks
 
         c = self.config.icp
         if hulls.landmarks is None:
@@ -599,7 +599,7 @@ class Pipeline:
 
     def limits(self, model):
         """The one-sided flexion limits of ``icp.limit_weight`` at the knees and elbows (None when
-        0), for :func:`torchmocap.icp.solve_pose`: (proximal, distal) pairs, the proximal
+        0), for :func:`torchmocap.track.icp.solve_pose`: (proximal, distal) pairs, the proximal
         segment's anterior rest axis (column X of its anatomical frame) times the joint's flexion
         sign (``torchmocap.kinematics``), the distal segment's long rest axis (column Z), the
         bounds ``sin(icp.knee_min_flexion_deg)`` / ``sin(icp.elbow_min_flexion_deg)``, the
@@ -623,12 +623,12 @@ class Pipeline:
         return pairs, a, b, bounds, torch.full_like(bounds, float(c.limit_weight))
 
     def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
-        """Track the model through the hull sequence (:class:`~torchmocap.icp.TrackResult`).
+        """Track the model through the hull sequence (:class:`~torchmocap.track.icp.TrackResult`).
 
         ``rig`` (the capture's cameras) is needed with ``icp.init=landmarks``; the warnings of the
         landmark triangulation come first in the result's ``warnings``.
         """
-        from .icp import Tracker
+        from .track.icp import Tracker
 
         t0 = time.perf_counter()
         extra: dict[str, Any] = {}
@@ -644,7 +644,7 @@ class Pipeline:
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
         for j, w in self.config.icp.joint_weights.items():
             jw[names.JOINT_INDEX[j]] = float(w)
-        from .icp import functional_joints
+        from .track.icp import functional_joints
 
         joints = model.joints.to(self.device, self.dtype)
         opts = self.tracker_options()
@@ -715,13 +715,13 @@ class Pipeline:
 
     def joint_reprojection(self, joints: np.ndarray, hulls: HullSequence, capture) -> dict[str, Any]:
         """report.json entries comparing the tracked joints, projected, with the segmenter's 2D
-        landmarks (:func:`~torchmocap.init_pose.joint_reprojection`); empty without landmarks.
+        landmarks (:func:`~torchmocap.track.init_pose.joint_reprojection`); empty without landmarks.
 
         ``joint_reprojection_px``: camera -> per-frame mean over the landmark joints (pixels);
         ``joint_reprojection_px_mean``: camera -> mean over frames; ``joint_reprojection_px_per_joint``:
         joint -> mean over frames and cameras.
         """
-        from .init_pose import LANDMARK_JOINTS, joint_reprojection
+        from .track.init_pose import LANDMARK_JOINTS, joint_reprojection
 
         if hulls.landmarks is None:
             return {}

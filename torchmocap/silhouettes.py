@@ -746,7 +746,7 @@ class MediaPipeSegmenter:
         The pose model's 33 BlazePose landmarks of the same frames are kept in
         ``last_landmarks``: pixels ``(B, C, 33, 2)`` float64 (OpenCV pixel centres) and
         visibility ``(B, C, 33)`` in [0, 1] (0 where no person was found), on the CPU; see
-        :mod:`torchmocap.init_pose` for their use.
+        :mod:`torchmocap.track.init_pose` for their use.
         """
         check_shape(frames, ["B", "C", "3", "H", "W"], "frames")
         dtype = frames.dtype if frames.is_floating_point() else torch.get_default_dtype()

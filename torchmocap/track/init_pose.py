@@ -13,7 +13,7 @@ Functions:
     :func:`sequence_from_landmarks` (pure tensor code). The pipeline uses the last one with the
     landmarks that :class:`~torchmocap.silhouettes.MediaPipeSegmenter` returns beside its masks
     (``icp.init=landmarks``): start poses for the tracker and observed joints for the ICP's
-    anchor term (:func:`torchmocap.icp.anchor_terms`).
+    anchor term (:func:`torchmocap.track.icp.anchor_terms`).
 
 BlazePose labels left and right from the image, and it swaps them on some back views. The
 triangulation tries every per-camera labelling and keeps the most consistent one; the global
@@ -28,10 +28,10 @@ from typing import Iterable
 import numpy as np
 import torch
 
-from . import names
-from .cameras import CameraRig, triangulate_rays
-from .errors import TorchmocapError, check_shape
-from .utils import smallest_rotation
+from .. import names
+from ..cameras import CameraRig, triangulate_rays
+from ..errors import TorchmocapError, check_shape
+from ..utils import smallest_rotation
 
 #: BlazePose landmark indices used here.
 LM = {
@@ -75,7 +75,7 @@ def detect_landmarks_sequence(frames: Iterable[torch.Tensor], sizes: torch.Tenso
         pixels (T, C, 33, 2) float64 and visibility (T, C, 33) float64 (0 where no person was
         found).
     """
-    from .silhouettes import _import_mediapipe, landmark_pixels
+    from ..silhouettes import _import_mediapipe, landmark_pixels
 
     mp_pose = _import_mediapipe("landmark detection")
     px, vis = [], []

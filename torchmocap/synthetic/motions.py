@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from scipy.interpolate import CubicSpline, PchipInterpolator
 
-from . import names
-from .errors import ConfigError, ShapeError, check_shape
+from .. import names
+from ..errors import ConfigError, ShapeError, check_shape
 
 __all__ = [
     "Motion",

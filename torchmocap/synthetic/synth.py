@@ -1,7 +1,7 @@
 """Synthetic captures with ground truth: subject + motion + cameras -> capture folder.
 
 :func:`synthesize` poses a subject (an :class:`~torchmocap.body.ArticulatedModel`) with a
-:class:`~torchmocap.motions.Motion` by forward kinematics and linear blend skinning, renders it
+:class:`~torchmocap.synthetic.motions.Motion` by forward kinematics and linear blend skinning, renders it
 (:mod:`torchmocap.render`) into every camera of a rig and writes a capture folder in the real
 layout, plus the ground truth::
 
@@ -36,10 +36,10 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from . import names, render
-from .body import ArticulatedModel, load_repository
-from .cameras import CameraRig, ring_rig
-from .errors import ConfigError, ShapeError, check_shape
+from .. import names, render
+from ..body import ArticulatedModel, load_repository
+from ..cameras import CameraRig, ring_rig
+from ..errors import ConfigError, ShapeError, check_shape
 from .motions import MOTIONS, Motion, get_motion, ground
 from .retarget import BVH_MOTIONS
 
@@ -191,7 +191,7 @@ def subject_with_own_chain(
         a new :class:`ArticulatedModel` with attribute ``joint_offsets`` (J, 3) (the total
         displacement from the source's joints, accumulated over repeated calls).
     """
-    from .body.build import anatomical_frames
+    from ..body.build import anatomical_frames
 
     if not joint_offset_std >= 0:
         raise ConfigError(f"subject_with_own_chain: joint_offset_std must be >= 0, got {joint_offset_std}")
@@ -255,8 +255,8 @@ def subject_from_mesh(
             mesh's distal landmarks with the body module's rules.
         name: model name.
     """
-    from .body.build import anatomical_frames
-    from .body.model import mesh_volume, stature
+    from ..body.build import anatomical_frames
+    from ..body.model import mesh_volume, stature
 
     check_shape(vertices, ["V", "3"], "vertices")
     check_shape(joints, [str(names.NUM_JOINTS), "3"], "joints")
@@ -438,7 +438,7 @@ def write_ground_truth(path: str | Path, joints: torch.Tensor, fps: float) -> Pa
         joints: (T, J, 3) joint centres in :data:`torchmocap.names.JOINTS` order.
         fps: frames per second (time = frame / fps).
     """
-    from .io.csv import write_joint_centers_csv
+    from ..io.csv import write_joint_centers_csv
 
     check_shape(joints, ["T", str(names.NUM_JOINTS), "3"], "joints")
     path = Path(path)
@@ -454,7 +454,7 @@ def read_ground_truth(path: str | Path) -> tuple[torch.Tensor, torch.Tensor]:
         joints (T, J, 3) float64 in :data:`torchmocap.names.JOINTS` order (NaN where missing)
         and times (T,).
     """
-    from .io.csv import read_joint_centers_csv
+    from ..io.csv import read_joint_centers_csv
 
     jc, times, jn = read_joint_centers_csv(path)
     missing = [j for j in names.JOINTS if j not in jn]
@@ -465,8 +465,8 @@ def read_ground_truth(path: str | Path) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _write_angles(path: Path, poses: torch.Tensor, rest_frames: torch.Tensor, fps: float) -> None:
-    from .io.csv import write_angles_csv
-    from .kinematics import all_joint_angles, segment_frames
+    from ..io.csv import write_angles_csv
+    from ..kinematics import all_joint_angles, segment_frames
 
     frames = segment_frames(poses, rest_frames)
     seg = {s: frames[:, i] for i, s in enumerate(names.SEGMENTS)}
@@ -477,7 +477,7 @@ def _write_angles(path: Path, poses: torch.Tensor, rest_frames: torch.Tensor, fp
 
 
 def _write_calibration(rig: CameraRig, path: Path) -> None:
-    from .calibration import write_calibration
+    from ..calibration import write_calibration
 
     write_calibration(rig, path)
 
@@ -522,7 +522,7 @@ def synthesize(
         seed: seeds the background texture, sensor noise, calibration and segmentation errors.
         noise: imperfections (default none).
         write_masks: also write exact (or corrupted) masks under ``silhouettes/``.
-        ground_motion: place the motion on the floor first (:func:`torchmocap.motions.ground`).
+        ground_motion: place the motion on the floor first (:func:`torchmocap.synthetic.motions.ground`).
         light_dir: (3,) light travel direction.
         render_dtype: dtype of the rasterisation (None = the subject's dtype).
         progress: show a tqdm progress bar.

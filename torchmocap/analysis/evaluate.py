@@ -3,7 +3,7 @@
 Truth files:
     ``ground_truth.csv`` (``frame,time,joint,x,y,z`` metres) and, when present beside it,
     ``ground_truth_angles.csv`` or ``truth/angles.csv`` (``frame,time,joint,flexion,adduction,
-    rotation`` degrees; :func:`torchmocap.synth.synthesize` writes the latter).
+    rotation`` degrees; :func:`torchmocap.synthetic.synth.synthesize` writes the latter).
 
 Metrics (frames where both run and truth are finite):
     - per-joint mean and RMS 3D joint-centre error (mm), and their mean over joints;
@@ -23,15 +23,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import names
-from .errors import TorchmocapError
+from .. import names
+from ..errors import TorchmocapError
 
 ANGLE_NAMES = ("flexion", "adduction", "rotation")
 
 
 def read_truth(path: str | Path) -> dict[str, Any]:
     """Read ``ground_truth.csv`` (+ ``ground_truth_angles.csv`` if beside it)."""
-    from .io.csv import read_angles_csv, read_joint_centers_csv
+    from ..io.csv import read_angles_csv, read_joint_centers_csv
 
     path = Path(path)
     if not path.is_file():
@@ -141,8 +141,8 @@ def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray],
 
 def cli_evaluate(run: str, truth: str, out: str | None = None) -> int:
     """``torchmocap evaluate --run RUN --truth ground_truth.csv``."""
-    from .io.csv import read_angles_csv, read_joint_centers_csv
-    from .report import markdown_table, plot_knee_angles, write_json
+    from ..io.csv import read_angles_csv, read_joint_centers_csv
+    from ..report import markdown_table, plot_knee_angles, write_json
 
     run_p = Path(run)
     if not (run_p / "joint_centers.csv").is_file():
@@ -187,7 +187,7 @@ def cli_evaluate(run: str, truth: str, out: str | None = None) -> int:
 
 def plot_errors(path: Path, ev: Mapping[str, Any]) -> Path:
     """Per-joint mean (bar) and RMS (tick) joint-centre error."""
-    from .report import _plt
+    from ..report import _plt
 
     plt = _plt()
     pj = ev["per_joint"]

@@ -1,8 +1,8 @@
 """Retarget BVH motion capture (e.g. the CMU database) onto the 15-segment body model.
 
-:func:`retarget_bvh` turns a BVH file into a :class:`~torchmocap.motions.Motion` for one
+:func:`retarget_bvh` turns a BVH file into a :class:`~torchmocap.synthetic.motions.Motion` for one
 subject (an :class:`~torchmocap.body.ArticulatedModel`), ready for
-:func:`~torchmocap.motions.ground` and :func:`~torchmocap.synth.synthesize`.
+:func:`~torchmocap.synthetic.motions.ground` and :func:`~torchmocap.synthetic.synth.synthesize`.
 
 Method (delta rotations from the BVH rest pose):
     1. The file is parsed with :func:`torchmocap.io.bvh.read_bvh` and posed with
@@ -31,13 +31,13 @@ Method (delta rotations from the BVH rest pose):
        BVH's ``*UpLeg``-``*Leg``-``*Foot``, both sides averaged; the file's length unit
        cancels), turned like the rotations, and centred so that the middle of the path (the
        mid-point of its first and last frames) is above the origin. Its z is 0: vertical
-       placement is :func:`~torchmocap.motions.ground`'s job (contact ``"floor"`` by default).
+       placement is :func:`~torchmocap.synthetic.motions.ground`'s job (contact ``"floor"`` by default).
     7. Optional resampling to ``fps``: rotations by slerp (``R0 exp(u log(R0^T R1))`` with roma's
        conversions), the root path linearly.
 
 Convention:
     World Z up, metres, subject facing +X with the left along +Y at rest (the body module's
-    convention). Motions are float64 on the CPU (like :mod:`torchmocap.motions`).
+    convention). Motions are float64 on the CPU (like :mod:`torchmocap.synthetic.motions`).
 
 The CMU data (``../shared/data/mocap/cmu_12_01_walk.bvh``): "The data used in this project was
 obtained from mocap.cs.cmu.edu. The database was created with funding from NSF EIA-0196217."
@@ -52,9 +52,9 @@ import numpy as np
 import roma
 import torch
 
-from . import names
-from .errors import ConfigError, TorchmocapError
-from .io.bvh import Z_UP_TO_Y_UP, bvh_forward_kinematics, read_bvh
+from .. import names
+from ..errors import ConfigError, TorchmocapError
+from ..io.bvh import Z_UP_TO_Y_UP, bvh_forward_kinematics, read_bvh
 from .motions import Motion
 
 __all__ = [
@@ -265,11 +265,11 @@ def retarget_bvh(
             parent.
         heading: "path" turns the motion so that the net hips displacement runs along +X;
             "rest" keeps the file's heading (its rest pose facing +X).
-        contact: the motion's contact for :func:`~torchmocap.motions.ground`.
+        contact: the motion's contact for :func:`~torchmocap.synthetic.motions.ground`.
         name: the motion's name (default the file's stem).
 
     Returns:
-        a :class:`~torchmocap.motions.Motion`: local rotations (T, 15, 3, 3) and root path
+        a :class:`~torchmocap.synthetic.motions.Motion`: local rotations (T, 15, 3, 3) and root path
         (T, 3) (z = 0), float64, ``angles`` empty.
 
     Raises:
@@ -400,7 +400,7 @@ def bvh_motion(source: str, model, frames: Optional[int] = None, fps: Optional[f
             default: frame 0 of the cgspeed files is a T-pose).
 
     Returns:
-        the :class:`~torchmocap.motions.Motion`.
+        the :class:`~torchmocap.synthetic.motions.Motion`.
     """
     if source in BVH_MOTIONS:
         path, name = bvh_path(source), source

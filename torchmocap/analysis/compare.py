@@ -40,7 +40,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import TorchmocapError
+from ..errors import TorchmocapError
 from .evaluate import ANGLE_NAMES, cmc
 
 __all__ = [
@@ -99,7 +99,7 @@ def load_joint_map(joint_map: str | Path | Mapping[str, Any] | None) -> dict[str
     Raises:
         TorchmocapError: unreadable file, unknown section, unknown joint name or a bad value.
     """
-    from . import names
+    from .. import names
 
     if joint_map is None:
         m: Mapping[str, Any] = DEFAULT_MAP
@@ -148,7 +148,7 @@ def read_run(run: str | Path) -> dict[str, Any]:
     Raises:
         TorchmocapError: missing folder, or neither ``angles.csv`` nor ``joint_centers.csv``.
     """
-    from .io.csv import read_angles_csv, read_joint_centers_csv
+    from ..io.csv import read_angles_csv, read_joint_centers_csv
 
     run = Path(run)
     if not run.is_dir():
@@ -440,8 +440,8 @@ def compare_run(run: str | Path, reference: str | Path, joint_map: str | Path | 
     Raises:
         TorchmocapError: bad run folder, unreadable C3D, mapped labels missing, nothing to compare.
     """
-    from .io.c3d import read_c3d
-    from .report import write_json
+    from ..io.c3d import read_c3d
+    from ..report import write_json
 
     if align_space not in ("none", "rigid"):
         raise TorchmocapError(f"align_space: expected 'none' or 'rigid', got {align_space!r}")
@@ -547,7 +547,7 @@ def _rigid_align(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 def plot_bland_altman(path: Path, joint: str, a: np.ndarray, b: np.ndarray) -> Path:
     """Bland–Altman plot of one joint's (T, 3) angles: mean vs difference, bias and ±1.96 SD."""
-    from .report import _plt
+    from ..report import _plt
 
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.3), dpi=110)
@@ -574,7 +574,7 @@ def plot_bland_altman(path: Path, joint: str, a: np.ndarray, b: np.ndarray) -> P
 
 
 def _markdown(res: Mapping[str, Any], od: Path) -> str:
-    from .report import markdown_table
+    from ..report import markdown_table
 
     s = res["sync"]
     md = ["# Comparison with a marker-based reference", "",
@@ -609,7 +609,7 @@ def cli_compare(run: str, reference: str, map_path: str | None, out: str | None,
     """
     import sys
 
-    from .report import markdown_table
+    from ..report import markdown_table
 
     try:
         res = compare_run(run, reference, joint_map=map_path, out=out, offset_s=offset_s,

@@ -7,7 +7,7 @@ minimises, per sample,
     F = w_H * sum_i w_i ||R_l[i] x_i + t_l[i] - z_c(i)||^2
         + sum_j w_G * w_G[j] ||R_p q_j + t_p - R_c q_j - t_c||^2,
 
-where ``z_c(i)`` is the hull point matched to ``x_i`` (:mod:`torchmocap.correspondence`),
+where ``z_c(i)`` is the hull point matched to ``x_i`` (:mod:`torchmocap.track.correspond`),
 ``q_j`` the rest location of joint j, and (p, c) its proximal and distal segments
 (:data:`torchmocap.names.JOINT_PAIRS`).
 
@@ -15,10 +15,10 @@ Three optional terms go beyond the paper, each for what a visual hull leaves ope
 
 - anchors (``solve_pose(anchors=, anchor_weights=)``): ``sum_j a_j (||R_p q_j + t_p - y_j||^2
   + ||R_c q_j + t_c - y_j||^2)`` pulls both predictions of joint j towards an observed position
-  ``y_j``, e.g. triangulated 2D landmarks (:mod:`torchmocap.init_pose`);
+  ``y_j``, e.g. triangulated 2D landmarks (:mod:`torchmocap.track.init_pose`);
 - an orientation prior (``prior_poses=, prior_weight=``) towards predicted poses, which holds
   the twist of limbs between frames;
-- soft hinges (``hinges=``, :mod:`torchmocap.priors`), which keep a knee turning about its
+- soft hinges (``hinges=``, :mod:`torchmocap.track.priors`), which keep a knee turning about its
   flexion axis.
 
 Convention:
@@ -59,7 +59,7 @@ from typing import NamedTuple, Sequence
 import roma
 import torch
 
-from torchmocap.correspondence import (
+from torchmocap.track.correspond import (
     Correspondences,
     NearestNeighbor,
     find_correspondences,
@@ -116,7 +116,7 @@ class ICPOptions:
     """Nearest-neighbour backend: ``"kdtree"``, ``"voxel"`` or ``"brute"``."""
     voxel_size: float = 0.02
     """Voxel edge (metres) of the ``"voxel"`` backend (its build time grows as 1 / size^3;
-    the refined lookup stays close to exact at 2 cm, see :mod:`torchmocap.correspondence`)."""
+    the refined lookup stays close to exact at 2 cm, see :mod:`torchmocap.track.correspond`)."""
     max_distance: float = math.inf
     """Pairs farther apart than this (metres) are rejected."""
     max_normal_angle: float | None = None
@@ -1030,12 +1030,12 @@ def solve_pose(
             Jacobian (identity) of that residual; every step is still checked on the exact F.
         prior_weight: its weight (per rad², in units of one point pair's squared metres).
         hinges: soft hinges ``(pairs (K, 2) long, axes (K, 3) rest coordinates, weights (K,))``,
-            optional: adds :func:`torchmocap.priors.hinge_cost` to F (e.g. the knees, which the
+            optional: adds :func:`torchmocap.track.priors.hinge_cost` to F (e.g. the knees, which the
             surface lets twist).
         limits: one-sided joint limits ``(pairs (L, 2) long, proximal axes a (L, 3), distal
             axes b (L, 3), bounds c (L,), weights w (L,))``, axes in rest coordinates, optional:
             adds ``sum_l w_l max(0, c_l - (R_p a_l) . (R_d b_l))^2`` to F
-            (:func:`torchmocap.priors.limit_cost`; e.g. a knee that must not over-extend).
+            (:func:`torchmocap.track.priors.limit_cost`; e.g. a knee that must not over-extend).
         rays: :class:`torchmocap.contours.ContourRays` with batch B, optional (needs
             ``model_normals``): every ray is paired with the posed model point that grazes it
             (:func:`torchmocap.contours.ray_correspondences`, gated at ``options.max_distance``),
@@ -1144,7 +1144,7 @@ def _solve_pose(points, labels, joints, hull, lengths, init_poses, *, model_norm
 
     use_rays = rays is not None and opt.ray_weight > 0
     if use_rays:
-        from .contours import ray_correspondences, ray_groups
+        from ..contours import ray_correspondences, ray_groups
 
         if mn is None:
             raise ShapeError("rays: need model_normals (a ray pairs with a model point whose normal faces across it)")
@@ -1707,7 +1707,7 @@ class Tracker:
             centers: (T, 3) centre of volume per frame (the hull stage's); default the mean of
                 the hull points.
             start_poses: (T, S, 4, 4) a start pose per frame from another source (e.g.
-                :func:`torchmocap.init_pose.start_poses` from 2D landmarks), optional. The first
+                :func:`torchmocap.track.init_pose.start_poses` from 2D landmarks), optional. The first
                 frame starts from it instead of the centroid alignment; with
                 ``options.restart`` every frame also tries it.
             anchors: (T, J, 3) observed joint positions per frame, optional (the anchor term

@@ -10,7 +10,7 @@ hinge ties the two segments' images of the joint's flexion axis ``a`` (rest coor
 which is zero for any rotation about ``a`` (flexion, free) and grows as ``4 sin^2(phi / 2)`` with
 the angle ``phi`` by which the axis is turned away (ab/adduction and axial rotation, held). It is
 the rotational sibling of the paper's soft joint term and enters the Gauss–Newton system the same
-way: with the increments of :func:`torchmocap.icp.apply_increment` (left-multiplied rotations
+way: with the increments of :func:`torchmocap.track.icp.apply_increment` (left-multiplied rotations
 ``R <- exp(dr) R``), ``d(R a) = -[R a]_x dr``.
 
 Joint limits are one-sided: ``L = sum_l w_l max(0, c_l - (R_p a_l) . (R_d b_l))^2``. With ``a`` the
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from .errors import check_shape
+from ..errors import check_shape
 
 __all__ = ["hinge_terms", "hinge_cost", "hinge_angles", "limit_cost", "limit_terms"]
 
@@ -53,9 +53,9 @@ def hinge_cost(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor, wei
 def hinge_terms(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor,
                 weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gauss–Newton contributions of the hinge term: ``J^T J`` (B, 6S, 6S), ``J^T r`` (B, 6S)
-    and the cost (B,), float64, in the parameterisation of :func:`torchmocap.icp.apply_increment`
+    and the cost (B,), float64, in the parameterisation of :func:`torchmocap.track.icp.apply_increment`
     (per segment ``(dr, dt)``; the hinge touches only the rotations). The solver's own path
-    (``torchmocap.icp._hinge_eq``), here on a model without points or joints.
+    (``torchmocap.track.icp._hinge_eq``), here on a model without points or joints.
 
     Args: as :func:`hinge_cost`.
     """
@@ -69,7 +69,7 @@ def hinge_terms(poses: torch.Tensor, pairs: torch.Tensor, axes: torch.Tensor,
 
 
 def _bare_model(poses: torch.Tensor, **terms):
-    """The solver's ``torchmocap.icp._Model`` without points or joints, for ``poses``' segment
+    """The solver's ``torchmocap.track.icp._Model`` without points or joints, for ``poses``' segment
     count and device, carrying only ``terms`` (``hinges=`` / ``limits=``: long pairs first, the
     rest cast to float64)."""
     from .icp import _Model
@@ -124,7 +124,7 @@ def limit_cost(poses: torch.Tensor, pairs: torch.Tensor, axes_p: torch.Tensor, a
 def limit_terms(poses: torch.Tensor, pairs: torch.Tensor, axes_p: torch.Tensor, axes_d: torch.Tensor,
                 bounds: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gauss–Newton contributions of :func:`limit_cost`: ``J^T J`` (B, 6S, 6S), ``J^T r`` (B, 6S)
-    and the cost (B,), float64 (the solver's own path, ``torchmocap.icp._limit_eq``, on a model
+    and the cost (B,), float64 (the solver's own path, ``torchmocap.track.icp._limit_eq``, on a model
     without points or joints). Args: as :func:`limit_cost`."""
     from .icp import _limit_eq
 
