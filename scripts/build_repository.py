@@ -22,7 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchmocap.body.build import build_repository, plot_figure2  # noqa: E402
+from torchmocap.body.ansur import plot_figure2  # noqa: E402
+from torchmocap.body.build import build_repository  # noqa: E402
 from torchmocap.body.repository import load_repository  # noqa: E402
 
 

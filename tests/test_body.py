@@ -369,7 +369,7 @@ def ansur():
     folder = SHARED_DATA / "anthropometry"
     if not (folder / "ansur2_male_public.csv").is_file():
         pytest.skip("../shared/data/anthropometry is absent")
-    from torchmocap.body.build import read_ansur
+    from torchmocap.body.ansur import read_ansur
 
     return read_ansur(folder)
 
@@ -391,7 +391,7 @@ def hanging_arm(repo):
 def test_fig2_upper_arm_trend_within_population(repo, ansur, hanging_arm):
     """The repository's acromion–radiale in ANSUR II's posture (arms hanging, elbows straight)
     trends within ±2 residual SD of ANSUR II's regression at every stature it spans."""
-    from torchmocap.body.build import trend_vs_population
+    from torchmocap.body.ansur import trend_vs_population
 
     for sex in ("male", "female"):
         m = repo.sex == sex
@@ -404,7 +404,7 @@ def test_fig2_measure_is_symmetric_and_equals_posing_one_model(repo, hanging_arm
     """The batched measure equals the per-model path through ArticulatedModel.pose_lbs /
     posed_joints (the repository's own skinning), and anny's symmetric body gives the same
     length on both sides."""
-    from torchmocap.body import build
+    from torchmocap.body import ansur, build
 
     # measured: mean |right - left| 0.09 mm, at most 1.9 mm (the heaviest, most muscular women)
     diff = np.abs(hanging_arm["right"] - hanging_arm["left"])
@@ -414,10 +414,10 @@ def test_fig2_measure_is_symmetric_and_equals_posing_one_model(repo, hanging_arm
 
     def posed(i):
         m = repo.model(i, dtype=torch.float64)
-        T = build.hanging_arm_poses(m.joints)
+        T = ansur.hanging_arm_poses(m.joints)
         return m.pose_lbs(T).numpy(), m.posed_joints(T).numpy()
 
-    marks = build.ansur_landmarks(*posed(ref), repo.faces)
+    marks = ansur.ansur_landmarks(*posed(ref), repo.faces)
     for i in (ref, 100):
         v, j = posed(i)
         for side in ("left", "right"):
@@ -430,13 +430,14 @@ def test_fig2_measure_is_symmetric_and_equals_posing_one_model(repo, hanging_arm
 
 
 def test_hanging_arm_poses_vertical_straight_and_rigid(repo):
-    from torchmocap.body import build
+    from torchmocap.body import ansur
+    from torchmocap.body.model import posed_joints
 
     m = repo.model(100, dtype=torch.float64)
-    T = build.hanging_arm_poses(m.joints)
+    T = ansur.hanging_arm_poses(m.joints)
     assert T.shape == (names.NUM_SEGMENTS, 4, 4)
     j = m.posed_joints(T)
-    torch.testing.assert_close(build.posed_joint_centres(T, m.joints), j, atol=1e-12, rtol=0)
+    torch.testing.assert_close(posed_joints(T, m.joints), j, atol=1e-12, rtol=0)
     down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
     J = names.JOINT_INDEX
     arm_segments = []
@@ -523,11 +524,11 @@ def test_ansur_landmark_rule_on_box_arms():
     z = 1.45, elbow at z = 1.15) the acromion is (0, ±0.20, 1.50), the radiale (0, ±0.23, 1.14),
     and acromion–radiale 0.36 m; the landmarks, carried as face points to a copy stretched by k
     along z, give 0.36 k, also when that copy is abducted by 40° (the posing brings it down)."""
-    from torchmocap.body import build
+    from torchmocap.body import ansur
 
     v, f, j, w = _box_arms()
-    marks = build.ansur_landmarks(v, j, f)
-    assert set(marks) == set(build.ANSUR_LANDMARKS)
+    marks = ansur.ansur_landmarks(v, j, f)
+    assert set(marks) == set(ansur.ANSUR_LANDMARKS)
     for side, sign in (("left", 1.0), ("right", -1.0)):
         for n, expected in (("acromion", (0.0, sign * 0.20, 1.50)), ("radiale", (0.0, sign * 0.23, 1.14))):
             face, bary = marks[f"{side}_{n}"]
@@ -538,21 +539,21 @@ def test_ansur_landmark_rule_on_box_arms():
     V = np.stack([m[0] for m in models])
     J = np.stack([m[2] for m in models])
     for side in ("left", "right"):
-        length = build.ansur_arm_length(V, J, f, w, reference=0, side=side)
+        length = ansur.ansur_arm_length(V, J, f, w, reference=0, side=side)
         np.testing.assert_allclose(length, [0.36, 0.36 * k, 0.36 * k], atol=1e-9)
     # Picked on the abducted copy instead, the rule sees the same posed geometry (re-picked on the
     # stretched arm: acromion at 1.5 k, radiale 1 cm below the elbow at 1.15 k).
-    length = build.ansur_arm_length(V, J, f, w, reference=2)
+    length = ansur.ansur_arm_length(V, J, f, w, reference=2)
     np.testing.assert_allclose(length[1:], 1.5 * k - (1.15 * k - 0.01), atol=1e-9)
     with pytest.raises(ValueError, match="misses"):
-        build.ray_outermost_hit(v, f, np.array([5.0, 0, 0]), np.array([0, 0, 1.0]))
+        ansur.ray_outermost_hit(v, f, np.array([5.0, 0, 0]), np.array([0, 0, 1.0]))
     with pytest.raises(ValueError, match="side"):
-        build.ansur_arm_length(V, J, f, w, reference=0, side="up")
+        ansur.ansur_arm_length(V, J, f, w, reference=0, side="up")
 
 
 def test_fig2_trend_function_against_numpy(ansur):
     """trend_vs_population against an independent computation (a population's own trend is 0 SD)."""
-    from torchmocap.body.build import trend_vs_population
+    from torchmocap.body.ansur import trend_vs_population
 
     s, a = ansur["male"]["stature"], ansur["male"]["acromionradialelength"]
     t = trend_vs_population(s / 1000.0, a / 1000.0, s, a)

@@ -183,14 +183,15 @@ class Repository:
         acromion and radiale picked once by an anatomical rule on the builder's reference man
         and carried to every model as face points of the shared topology, measured along the
         posed (vertical) shoulder->elbow axis; see
-        :func:`torchmocap.body.build.ansur_arm_length` (numpy/torch only, no anny).
+        :func:`torchmocap.body.ansur.ansur_arm_length` (numpy/torch only, no anny).
         The older A-pose measure is ``landmark_distance("left_acromion", "left_radiale",
         along=("left_shoulder", "left_elbow"))``.
 
         Args:
             side: ``"left"`` or ``"right"``.
         """
-        from torchmocap.body.build import ansur_arm_length, reference_model_index
+        from torchmocap.body.ansur import ansur_arm_length
+        from torchmocap.body.build import reference_model_index
 
         w = self.skin_weights.astype(np.float64)
         return ansur_arm_length(self.vertices_q.astype(np.float64) * self.vertex_quantum,
