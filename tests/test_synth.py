@@ -1,4 +1,5 @@
-"""Synthetic captures: renderer, procedural motions, capture writer (torchmocap.render/motions/synth)."""
+"""Synthetic captures: rasteriser, scene, procedural motions, capture writer
+(torchmocap.render, torchmocap.synthetic.scene/motions/synth)."""
 from __future__ import annotations
 
 import hashlib
@@ -15,6 +16,7 @@ import trimesh
 from torchmocap.utils import torch_threads
 from torchmocap import kinematics, names, render
 from torchmocap.synthetic import motions, synth
+from torchmocap.synthetic.scene import background_plates, make_scene, render_frames
 from torchmocap.cameras import CameraRig, ring_rig
 from torchmocap.errors import ConfigError, ShapeError
 
@@ -141,11 +143,11 @@ class TestMasks:
 class TestFrames:
     def test_frames_minus_plates_give_masks(self, anny):
         rig = ring_rig(4, size=SMALL)
-        scene = render.make_scene(rig, seed=1)
+        scene = make_scene(rig, seed=1)
         verts = anny.vertices
-        frames, masks = render.render_frames(verts, anny.faces, rig, scene,
-                                             render.segment_vertex_colors(anny.labels))
-        plates = render.background_plates(scene)
+        frames, masks = render_frames(verts, anny.faces, rig, scene,
+                                      render.segment_vertex_colors(anny.labels))
+        plates = background_plates(scene)
         assert frames.shape == (4, SMALL[1], SMALL[0], 3) and frames.dtype == np.uint8
         diff = np.abs(frames.astype(int) - plates.astype(int)).max(-1)
         simple = diff > 8
@@ -180,8 +182,8 @@ class TestFrames:
         params = SilhouetteParams(**dict(cfg.silhouettes.params))  # as Pipeline._silhouette_params
         assert all(getattr(params, k) == v for k, v in FIDELITY.items())
         rig = ring_rig(8, radius=4.0, height=1.6, target_height=0.9, size=(640, 480)).select([1, 3, 6])
-        scene = render.make_scene(rig, seed=1)
-        plate = torch.from_numpy(render.background_plates(scene)).permute(0, 3, 1, 2)
+        scene = make_scene(rig, seed=1)
+        plate = torch.from_numpy(background_plates(scene)).permute(0, 3, 1, 2)
         cols = render.segment_vertex_colors(anny.labels).float()
         rig32 = rig.to(dtype=torch.float32)
         poses = {"rest": anny.vertices}
@@ -191,7 +193,7 @@ class TestFrames:
         old = SilhouetteParams(**PIXEL_CLEANUP)  # radii in pixels, every hole filled
         worst_old, loops = 1.0, 0.0
         for pose, verts in poses.items():
-            frames, exact = render.render_frames(verts.float(), anny.faces, rig32, scene, cols, cull_backfaces=True)
+            frames, exact = render_frames(verts.float(), anny.faces, rig32, scene, cols, cull_backfaces=True)
             fr = torch.from_numpy(frames).permute(0, 3, 1, 2)[None]
             exact = torch.from_numpy(exact)
             assert (exact.flatten(1).sum(1) > 10000).all()
@@ -207,10 +209,10 @@ class TestFrames:
 
     def test_shadow_only_darkens_the_floor(self, anny):
         rig = ring_rig(2, size=SMALL)
-        scene = render.make_scene(rig, seed=2)
+        scene = make_scene(rig, seed=2)
         cols = render.segment_vertex_colors(anny.labels)
-        plain, m0 = render.render_frames(anny.vertices, anny.faces, rig, scene, cols)
-        shad, m1 = render.render_frames(anny.vertices, anny.faces, rig, scene, cols, shadow_strength=0.5)
+        plain, m0 = render_frames(anny.vertices, anny.faces, rig, scene, cols)
+        shad, m1 = render_frames(anny.vertices, anny.faces, rig, scene, cols, shadow_strength=0.5)
         assert (m0 == m1).all()
         bg = ~m0
         a, b = plain[bg].astype(float), shad[bg].astype(float)
@@ -225,14 +227,14 @@ class TestFrames:
         assert floor[darker].all()
 
     def test_scene_of_another_rig_rejected(self, mann):
-        scene = render.make_scene(ring_rig(2, size=SMALL))
+        scene = make_scene(ring_rig(2, size=SMALL))
         with pytest.raises(ShapeError, match="make_scene"):
-            render.render_frames(mann.vertices, mann.faces, ring_rig(3, size=SMALL), scene,
-                                 render.segment_vertex_colors(mann.labels))
+            render_frames(mann.vertices, mann.faces, ring_rig(3, size=SMALL), scene,
+                          render.segment_vertex_colors(mann.labels))
 
     def test_scene_is_world_consistent_and_seeded(self):
         rig = ring_rig(2, size=SMALL)
-        s1, s2, s3 = render.make_scene(rig, seed=4), render.make_scene(rig, seed=4), render.make_scene(rig, seed=5)
+        s1, s2, s3 = make_scene(rig, seed=4), make_scene(rig, seed=4), make_scene(rig, seed=5)
         assert torch.equal(s1.plates, s2.plates)
         assert not torch.equal(s1.plates, s3.plates)
         # a floor point seen by camera 0 projects where its floor_xy says

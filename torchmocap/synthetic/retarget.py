@@ -55,6 +55,7 @@ import torch
 from .. import names
 from ..errors import ConfigError, TorchmocapError
 from ..io.bvh import Z_UP_TO_Y_UP, bvh_forward_kinematics, read_bvh
+from ..utils import smallest_rotation
 from .motions import Motion
 
 __all__ = [
@@ -123,26 +124,6 @@ def bvh_path(name: str) -> Path:
 
 
 # --------------------------------------------------------------------------- rotations
-def _smallest_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3, 3) smallest rotation taking direction ``a`` onto direction ``b`` (Rodrigues)."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    v = np.cross(a, b)
-    c = float(a @ b)
-    s = float(np.linalg.norm(v))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        # opposite: half turn about any axis perpendicular to a
-        p = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        p /= np.linalg.norm(p)
-        return 2.0 * np.outer(p, p) - np.eye(3)
-    k = v / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    ang = np.arctan2(s, c)
-    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
-
-
 def rest_alignment(our_directions: np.ndarray, bvh_directions: np.ndarray) -> np.ndarray:
     """Per-segment rest alignment rotations.
 
@@ -151,9 +132,12 @@ def rest_alignment(our_directions: np.ndarray, bvh_directions: np.ndarray) -> np
         bvh_directions: (S, 3) the BVH rest bone directions, in the same world.
 
     Returns:
-        (S, 3, 3) rotations ``A_s`` with ``A_s our_s ∥ bvh_s`` (the smallest such rotation).
+        (S, 3, 3) rotations ``A_s`` with ``A_s our_s ∥ bvh_s`` (the smallest such rotation,
+        :func:`torchmocap.utils.smallest_rotation`), float64.
     """
-    return np.stack([_smallest_rotation(a, b) for a, b in zip(our_directions, bvh_directions)])
+    ours = torch.as_tensor(np.asarray(our_directions, dtype=np.float64))
+    theirs = torch.as_tensor(np.asarray(bvh_directions, dtype=np.float64))
+    return smallest_rotation(ours, theirs).numpy()
 
 
 def world_to_local(world: torch.Tensor, rest_frames: torch.Tensor,
@@ -237,6 +221,198 @@ def _rz(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+class _PosedBVH:
+    """The selected frames of a BVH file, posed, and its rest pose.
+
+    Attributes:
+        path: the file (for error messages).
+        bvh: the parsed file (:func:`torchmocap.io.bvh.read_bvh`), ``motion`` cut to the frames.
+        index: BVH joint name -> joint index.
+        pos, rot: (T, J, 3) world positions and (T, J, 3, 3) world rotations of the BVH joints
+            (Z-up world, metres).
+        rpos, rrot: (J, 3) and (J, 3, 3), the same for the rest pose (all channels zero).
+    """
+
+    def __init__(self, path: Path, bvh: dict, index: dict[str, int]):
+        self.path, self.bvh, self.index = path, bvh, index
+        self.pos, self.rot, self.rpos, self.rrot = _bvh_pose(bvh)
+
+    @property
+    def num_frames(self) -> int:
+        """T, the number of selected frames."""
+        return self.pos.shape[0]
+
+    def at(self, point: str) -> np.ndarray:
+        """(T, 3) positions of a BVH joint or ``<Joint>.end`` End Site in every frame."""
+        return _positions(self.bvh, self.pos, self.rot, point, self.index, self.path)
+
+    def rest(self, point: str) -> np.ndarray:
+        """(3,) position of a BVH joint or ``<Joint>.end`` End Site in the rest pose."""
+        return _positions(self.bvh, self.rpos[None], self.rrot[None], point, self.index, self.path)[0]
+
+
+def _check_options(jmap: Mapping, heading: str, step: int) -> None:
+    """The checks of :func:`retarget_bvh`'s options that need no file.
+
+    Raises:
+        ConfigError: unknown segments in the joint map, bad heading or step.
+    """
+    unknown = sorted(set(jmap) - set(names.SEGMENTS))
+    if unknown:
+        raise ConfigError(f"retarget_bvh: joint_map has unknown segments {unknown}")
+    if heading not in ("path", "rest"):
+        raise ConfigError(f"retarget_bvh: heading must be 'path' or 'rest', got {heading!r}")
+    if int(step) < 1:
+        raise ConfigError(f"retarget_bvh: step must be >= 1, got {step}")
+
+
+def _read_frames(path: Path, jmap: Mapping, units: str, start: int, stop: Optional[int],
+                 step: int) -> tuple[_PosedBVH, dict[str, tuple[str, str, str]], float]:
+    """Read a BVH, check it against the joint map and pose its frames ``[start:stop:step]``.
+
+    Returns:
+        the posed frames, the (hip, knee, ankle) BVH points of each side ("left", "right": the
+        first points of the thigh, shank and foot bones) and the frame rate of the selection.
+
+    Raises:
+        ConfigError: empty frame range, leg segments missing from the joint map.
+        TorchmocapError: unreadable file, BVH joints missing, NaN channel values.
+    """
+    bvh = read_bvh(path, units=units)
+    n_all = bvh["motion"].shape[0]
+    frames = range(n_all)[start:stop:int(step)]
+    if len(frames) < 1:
+        raise ConfigError(f"{path}: frames [{start}:{stop}:{step}] select nothing of {n_all} frames")
+    index = {n: i for i, n in enumerate(bvh["names"])}
+    lacking = [s for s in _LEG_SEGMENTS if s not in jmap]
+    if lacking:
+        raise ConfigError(f"retarget_bvh: joint_map must map the leg segments, missing {lacking}")
+    # hip, knee, ankle of each side: the first point of the thigh, shank and foot bones
+    legs = {sd: tuple(jmap[f"{sd}_{p}"][1][0] for p in ("thigh", "shank", "foot"))
+            for sd in ("left", "right")}
+    needed = {p.removesuffix(".end") for drv, bone in jmap.values() for p in (*drv, *bone)}
+    missing = sorted(needed - set(index))
+    if missing:
+        raise TorchmocapError(
+            f"{path}: the BVH has no joints {missing} (it has {bvh['names']}); pass a joint_map"
+        )
+    bvh = dict(bvh)
+    bvh["motion"] = bvh["motion"][list(frames)]
+    if not np.isfinite(bvh["motion"]).all():
+        raise TorchmocapError(f"{path}: NaN channel values in the selected frames")
+    src_fps = float(bvh["rate"]) / int(step)
+    return _PosedBVH(path, bvh, index), legs, src_fps
+
+
+def _rest_leg_length(src: _PosedBVH, legs: Mapping[str, tuple[str, str, str]]) -> float:
+    """The BVH's rest leg length (hip-knee plus knee-ankle, mean of both sides), file units.
+
+    Raises:
+        TorchmocapError: zero length.
+    """
+    rp = src.rest
+    theirs_leg = np.mean([np.linalg.norm(rp(a) - rp(b)) + np.linalg.norm(rp(b) - rp(c))
+                          for a, b, c in legs.values()])
+    if not theirs_leg > 0:
+        raise TorchmocapError(f"{src.path}: the BVH legs {legs} have zero length at rest")
+    return theirs_leg
+
+
+def _heading(src: _PosedBVH, legs: Mapping[str, tuple[str, str, str]], heading: str,
+             theirs_leg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 2: the turns about Z of the BVH world and the turned hip midpoint path.
+
+    Returns:
+        ``H0`` (3, 3), the turn that makes the rest pose face +X (left hip axis along +Y);
+        ``H`` (3, 3), that turn followed, for ``heading="path"`` and a subject who moves more
+        than 0.1 leg length, by the one that puts the net hips displacement along +X; and the
+        hip midpoint path turned by ``H``, (T, 3).
+    """
+    hips = (legs["left"][0], legs["right"][0])
+    left = src.rest(hips[0]) - src.rest(hips[1])
+    yaw_rest = np.pi / 2 - np.arctan2(left[1], left[0])
+    H = _rz(yaw_rest)
+    mid = 0.5 * (src.at(hips[0]) + src.at(hips[1])) @ H.T  # (T, 3)
+    if heading == "path":
+        d = mid[-1, :2] - mid[0, :2]
+        if np.linalg.norm(d) > 0.1 * theirs_leg:  # else: in place, keep the rest facing
+            H = _rz(-np.arctan2(d[1], d[0])) @ H
+            mid = 0.5 * (src.at(hips[0]) + src.at(hips[1])) @ H.T
+    return _rz(yaw_rest), H, mid
+
+
+def _bvh_delta(src: _PosedBVH, drivers: Sequence[str]) -> np.ndarray:
+    """(T, 3, 3) rotations from the BVH rest of one segment's driving joints (step 3).
+
+    One driver: its world rotation times its rest rotation's inverse; several: the rigid fit
+    (:func:`roma.rigid_points_registration`) of their rest positions onto each frame's.
+    """
+    drivers = tuple(drivers)
+    if len(drivers) == 1:
+        j = src.index[drivers[0]]
+        return src.rot[:, j] @ src.rrot[j].T  # (T, 3, 3) delta from the BVH rest
+    x = np.stack([src.rest(d) for d in drivers])  # (N, 3)
+    y = np.stack([src.at(d) for d in drivers], 1)  # (T, N, 3)
+    Rt, _ = roma.rigid_points_registration(
+        torch.from_numpy(x).expand(src.num_frames, -1, -1), torch.from_numpy(y))
+    return Rt.numpy()
+
+
+def _world_rotations(src: _PosedBVH, jmap: Mapping, rest_rotations: np.ndarray, H0: np.ndarray,
+                     H: np.ndarray) -> np.ndarray:
+    """Steps 3-4: world-from-rest rotations ``W_s(t) = H D_s(t) A_s`` of our segments.
+
+    Args:
+        src: the posed BVH.
+        jmap: our segment name -> (driving BVH joints, (from, to) BVH rest bone).
+        rest_rotations: (S, 3, 3) rotations of our rest anatomical frames.
+        H0, H: (3, 3) the rest-facing and the final turns (:func:`_heading`).
+
+    Returns:
+        (T, S, 3, 3); a segment without a source keeps its rest pose relative to its parent.
+
+    Raises:
+        TorchmocapError: a BVH rest bone of zero length.
+    """
+    W = np.broadcast_to(np.eye(3), (src.num_frames, names.NUM_SEGMENTS, 3, 3)).copy()
+    have = np.zeros(names.NUM_SEGMENTS, bool)
+    for seg, (drivers, bone) in jmap.items():
+        s = names.SEGMENT_INDEX[seg]
+        col, sign = _OUR_AXIS[seg]
+        ours = sign * rest_rotations[s][:, col]
+        theirs = H0 @ (src.rest(bone[1]) - src.rest(bone[0]))  # rest alignment in the rest-facing world
+        if np.linalg.norm(theirs) < 1e-9:
+            raise TorchmocapError(f"{src.path}: segment {seg!r}: BVH bone {bone} has zero length at rest")
+        A = smallest_rotation(torch.from_numpy(ours), torch.from_numpy(theirs)).numpy()
+        W[:, s] = H @ _bvh_delta(src, drivers) @ H0.T @ A
+        have[s] = True
+    for s in range(1, names.NUM_SEGMENTS):
+        if not have[s]:
+            W[:, s] = W[:, names.SEGMENT_PARENT[s]]
+    return W
+
+
+def _root_path(mid: np.ndarray, joints: np.ndarray, theirs_leg: float) -> tuple[np.ndarray, float]:
+    """Step 6: the root path from the turned hip midpoint path.
+
+    Args:
+        mid: (T, 3) hip midpoint path (file units, turned).
+        joints: (J, 3) our rest joints.
+        theirs_leg: the BVH's rest leg length (:func:`_rest_leg_length`).
+
+    Returns:
+        (T, 3) path scaled by the leg-length ratio, centred, z = 0, and the ratio (ours / BVH).
+    """
+    JI = names.JOINT_INDEX
+    ours_leg = np.mean([np.linalg.norm(joints[JI[f"{sd}_hip"]] - joints[JI[f"{sd}_knee"]])
+                        + np.linalg.norm(joints[JI[f"{sd}_knee"]] - joints[JI[f"{sd}_ankle"]])
+                        for sd in ("left", "right")])
+    k = ours_leg / theirs_leg
+    root = k * (mid - 0.5 * (mid[0] + mid[-1]))
+    root[:, 2] = 0.0
+    return root, k
+
+
 def retarget_bvh(
     path,
     model,
@@ -278,106 +454,16 @@ def retarget_bvh(
     """
     path = Path(path)
     jmap = dict(CMU_MAP if joint_map is None else joint_map)
-    unknown = sorted(set(jmap) - set(names.SEGMENTS))
-    if unknown:
-        raise ConfigError(f"retarget_bvh: joint_map has unknown segments {unknown}")
-    if heading not in ("path", "rest"):
-        raise ConfigError(f"retarget_bvh: heading must be 'path' or 'rest', got {heading!r}")
-    if int(step) < 1:
-        raise ConfigError(f"retarget_bvh: step must be >= 1, got {step}")
-    bvh = read_bvh(path, units=units)
-    n_all = bvh["motion"].shape[0]
-    frames = range(n_all)[start:stop:int(step)]
-    if len(frames) < 1:
-        raise ConfigError(f"{path}: frames [{start}:{stop}:{step}] select nothing of {n_all} frames")
-    index = {n: i for i, n in enumerate(bvh["names"])}
-    lacking = [s for s in _LEG_SEGMENTS if s not in jmap]
-    if lacking:
-        raise ConfigError(f"retarget_bvh: joint_map must map the leg segments, missing {lacking}")
-    # hip, knee, ankle of each side: the first point of the thigh, shank and foot bones
-    legs = {sd: tuple(jmap[f"{sd}_{p}"][1][0] for p in ("thigh", "shank", "foot"))
-            for sd in ("left", "right")}
-    needed = {p.removesuffix(".end") for drv, bone in jmap.values() for p in (*drv, *bone)}
-    missing = sorted(needed - set(index))
-    if missing:
-        raise TorchmocapError(
-            f"{path}: the BVH has no joints {missing} (it has {bvh['names']}); pass a joint_map"
-        )
-    bvh = dict(bvh)
-    bvh["motion"] = bvh["motion"][list(frames)]
-    if not np.isfinite(bvh["motion"]).all():
-        raise TorchmocapError(f"{path}: NaN channel values in the selected frames")
-    src_fps = float(bvh["rate"]) / int(step)
-    pos, rot, rpos, rrot = _bvh_pose(bvh)
-    T = pos.shape[0]
-
-    def P(point: str, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-        return _positions(bvh, p, r, point, index, path)
-
-    rest_p, rest_r = rpos[None], rrot[None]
-
-    def rp(point: str) -> np.ndarray:
-        return P(point, rest_p, rest_r)[0]
-
-    theirs_leg = np.mean([np.linalg.norm(rp(a) - rp(b)) + np.linalg.norm(rp(b) - rp(c))
-                          for a, b, c in legs.values()])
-    if not theirs_leg > 0:
-        raise TorchmocapError(f"{path}: the BVH legs {legs} have zero length at rest")
-
-    # 2. face +X at rest (left hip axis along +Y), then optionally along the walking path
-    hips = (legs["left"][0], legs["right"][0])
-    left = P(hips[0], rest_p, rest_r)[0] - P(hips[1], rest_p, rest_r)[0]
-    yaw_rest = np.pi / 2 - np.arctan2(left[1], left[0])
-    H = _rz(yaw_rest)
-    mid = 0.5 * (P(hips[0], pos, rot) + P(hips[1], pos, rot)) @ H.T  # (T, 3)
-    if heading == "path":
-        d = mid[-1, :2] - mid[0, :2]
-        if np.linalg.norm(d) > 0.1 * theirs_leg:  # else: in place, keep the rest facing
-            H = _rz(-np.arctan2(d[1], d[0])) @ H
-            mid = 0.5 * (P(hips[0], pos, rot) + P(hips[1], pos, rot)) @ H.T
-
-    # 3.-4. world-from-rest rotations of our segments
+    _check_options(jmap, heading, step)
+    src, legs, src_fps = _read_frames(path, jmap, units, start, stop, step)
+    theirs_leg = _rest_leg_length(src, legs)
+    H0, H, mid = _heading(src, legs, heading, theirs_leg)
     F = model.rest_frames.detach().to("cpu", torch.float64)
-    Fr = F[:, :3, :3].numpy()
-    J = model.joints.detach().to("cpu", torch.float64).numpy()
-    W = np.broadcast_to(np.eye(3), (T, names.NUM_SEGMENTS, 3, 3)).copy()
-    have = np.zeros(names.NUM_SEGMENTS, bool)
-    H0 = _rz(yaw_rest)  # rest alignment is done in the rest-facing world
-    for seg, (drivers, bone) in jmap.items():
-        s = names.SEGMENT_INDEX[seg]
-        col, sign = _OUR_AXIS[seg]
-        ours = sign * Fr[s][:, col]
-        theirs = H0 @ (rp(bone[1]) - rp(bone[0]))
-        if np.linalg.norm(theirs) < 1e-9:
-            raise TorchmocapError(f"{path}: segment {seg!r}: BVH bone {bone} has zero length at rest")
-        A = _smallest_rotation(ours, theirs)
-        drivers = tuple(drivers)
-        if len(drivers) == 1:
-            j = index[drivers[0]]
-            D = rot[:, j] @ rrot[j].T  # (T, 3, 3) delta from the BVH rest
-        else:
-            x = np.stack([rp(d) for d in drivers])  # (N, 3)
-            y = np.stack([P(d, pos, rot) for d in drivers], 1)  # (T, N, 3)
-            Rt, _ = roma.rigid_points_registration(
-                torch.from_numpy(x).expand(T, -1, -1), torch.from_numpy(y))
-            D = Rt.numpy()
-        W[:, s] = H @ D @ H0.T @ A
-        have[s] = True
-    # a segment without a source keeps its rest pose relative to its parent
-    for s in range(1, names.NUM_SEGMENTS):
-        if not have[s]:
-            W[:, s] = W[:, names.SEGMENT_PARENT[s]]
+    W = _world_rotations(src, jmap, F[:, :3, :3].numpy(), H0, H)
     local = world_to_local(torch.from_numpy(W), F)
     # re-orthonormalise (numerical drift of the products)
     local = roma.special_procrustes(local)
-
-    # 6. root path: hip midpoint, scaled by the leg-length ratio, centred, z = 0
-    JI = names.JOINT_INDEX
-    ours_leg = np.mean([np.linalg.norm(J[JI[f"{sd}_hip"]] - J[JI[f"{sd}_knee"]])
-                        + np.linalg.norm(J[JI[f"{sd}_knee"]] - J[JI[f"{sd}_ankle"]]) for sd in legs])
-    k = ours_leg / theirs_leg
-    root = k * (mid - 0.5 * (mid[0] + mid[-1]))
-    root[:, 2] = 0.0
+    root, k = _root_path(mid, model.joints.detach().to("cpu", torch.float64).numpy(), theirs_leg)
     motion = Motion(name or path.stem, src_fps, local, torch.from_numpy(root), contact, {})
     motion.leg_ratio = float(k)  # type: ignore[attr-defined]  # ours / BVH, for reports
     if fps is not None and float(fps) != src_fps:

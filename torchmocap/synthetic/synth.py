@@ -2,8 +2,8 @@
 
 :func:`synthesize` poses a subject (an :class:`~torchmocap.body.ArticulatedModel`) with a
 :class:`~torchmocap.synthetic.motions.Motion` by forward kinematics and linear blend skinning, renders it
-(:mod:`torchmocap.render`) into every camera of a rig and writes a capture folder in the real
-layout, plus the ground truth::
+(:mod:`torchmocap.synthetic.scene`, on the rasteriser of :mod:`torchmocap.render`) into every
+camera of a rig and writes a capture folder in the real layout, plus the ground truth::
 
     <out>/calibration.toml              the cameras as written (maybe perturbed, see NoiseOptions)
     <out>/images/<cam>/000000.png       colour frames (RGB PNG)
@@ -42,6 +42,7 @@ from ..cameras import CameraRig, ring_rig
 from ..errors import ConfigError, ShapeError, check_shape
 from .motions import MOTIONS, Motion, get_motion, ground
 from .retarget import BVH_MOTIONS
+from .scene import background_plates, make_scene, render_frames
 
 __all__ = [
     "NoiseOptions",
@@ -541,7 +542,7 @@ def synthesize(
     body = clothed(subject, noise.clothing_m)
     colors = render.segment_vertex_colors(body.labels)
     rdt = render_dtype or body.vertices.dtype
-    scene = render.make_scene(rig, seed=seed)
+    scene = make_scene(rig, seed=seed)
     rng = np.random.default_rng(int(seed))
 
     def noisy(img: np.ndarray) -> np.ndarray:
@@ -558,7 +559,7 @@ def synthesize(
     _write_calibration(written.to(device="cpu", dtype=torch.float64), out / "calibration.toml")
     (out / "truth").mkdir(exist_ok=True)
     _write_calibration(rig.to(device="cpu", dtype=torch.float64), out / "truth" / "calibration.toml")
-    plates = render.background_plates(scene)
+    plates = background_plates(scene)
     for c, name in enumerate(rig.names):
         _imwrite(out / "background" / f"{name}.png", noisy(plates[c]))
 
@@ -574,7 +575,7 @@ def synthesize(
     rig_r = rig.to(dtype=rdt)
     for t in it:
         verts = body.pose_lbs(poses[t]).to(rdt)
-        frames, masks = render.render_frames(
+        frames, masks = render_frames(
             verts, faces, rig_r, scene, colors.to(rdt), light, shadow_strength=noise.shadow,
             cull_backfaces=cull,
         )
