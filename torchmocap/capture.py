@@ -60,7 +60,6 @@ from .cameras import CameraRig
 from .errors import CalibrationError, CaptureError
 from .frame_sources import (  # noqa: F401 - re-exported: natural_key, read_mask, ... are public here too
     IMAGE_EXTENSIONS,
-    MAX_SEQUENTIAL_SKIP,
     VIDEO_EXTENSIONS,
     _ImageSource,
     _media_files,
