@@ -1,6 +1,6 @@
 # The built-in defaults, written out (python -c "from torchmocap.config import RunConfig, to_yaml; print(to_yaml(RunConfig()))").
 # Every key is documented in torchmocap/config.py; tests/test_config.py checks that this file equals the defaults.
-# Override any of them on the command line: torchmocap run configs/default.yaml --capture C --out R icp.w_joint=50
+# Override any of them on the command line: torchmocap run configs/default.yaml --capture C --out R track.terms.w_joint=50
 device: cpu
 dtype: float32
 batch_size: 8
@@ -34,6 +34,7 @@ hull:
   coarse_min_views: null
   coarse_frames: 5
   margin: 0.25
+  contour_rays: 400
 body:
   model: null
   select_frames: 5
@@ -43,44 +44,59 @@ body:
   max_scale: 0.08
   min_skin_weight: 0.0
   hull_volume_factor: 1.15
-icp:
-  iterations: 25
-  w_point: 1.0
-  w_joint: 100.0
-  joint_weights: {}
-  hard_joints: false
-  backend: kdtree
-  max_distance: 0.1
-  symmetric: false
-  max_normal_angle_deg: 45.0
-  init: centroid
-  landmark_weight: 20.0
-  temporal_weight: 0.0
-  knee_hinge_weight: 20.0
-  elbow_hinge_weight: 20.0
-  wrist_weight: 0.0
-  limit_weight: 0.0
-  knee_min_flexion_deg: -5.0
-  elbow_min_flexion_deg: -5.0
-  landmark_restart: false
-  landmark_smooth: 9
-  landmark_max_error_px: 25.0
-  heading_hypotheses: 8
-  first_frame_iterations: 40
-  first_frame_coarse_iterations: 20
-  first_frame_symmetric: false
-  constant_velocity: true
-  frame_coarse_iterations: 10
-  frame_coarse_distance: 0.2
-  frame_coarse_points: 0
-  skinning: true
-  refine_joints: 1
-  refine_joint_scale: 0.05
-  silhouette_weight: 2.0
-  silhouette_rays: 400
-  refine_warm_start: false
-  joint_prior: 0.3
-  damping: 0.001
+track:
+  solve:
+    iterations: 25
+    damping: 0.001
+    max_trials: 8
+    xtol: 1.0e-06
+    ftol: 1.0e-10
+    backend: kdtree
+    nn_voxel_size: 0.01
+    cache_nn: true
+    max_distance: 0.1
+    max_normal_angle_deg: 45.0
+    symmetric: false
+  terms:
+    w_point: 1.0
+    w_joint: 100.0
+    joint_weights: {}
+    hard_joints: false
+    hard_joint_weight: 1000000.0
+    skinning: true
+    silhouette_weight: 2.0
+    ray_min_cos: 0.5
+    temporal_weight: 0.0
+    knee_hinge_weight: 20.0
+    elbow_hinge_weight: 20.0
+    wrist_weight: 0.0
+    limit_weight: 0.0
+    knee_min_flexion_deg: -5.0
+    elbow_min_flexion_deg: -5.0
+  first_frame:
+    init: centroid
+    heading_hypotheses: 8
+    min_travel: 0.1
+    iterations: 40
+    coarse_iterations: 20
+    coarse_joint_weight: 10000.0
+    symmetric: false
+  frames:
+    constant_velocity: true
+    coarse_iterations: 10
+    coarse_distance: 0.2
+    coarse_points: 0
+    min_points: 50
+  landmarks:
+    weight: 20.0
+    restart: false
+    smooth: 9
+    max_error_px: 25.0
+  refine:
+    passes: 1
+    joint_scale: 0.05
+    joint_prior: 0.3
+    warm_start: false
 output:
   overlays: true
   overlay_frames: 3

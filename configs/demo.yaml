@@ -7,9 +7,10 @@ hull:
   voxel_size: 0.01
 body:
   num_points: 5000
-icp:
-  iterations: 25
-  backend: kdtree
+track:
+  solve:
+    iterations: 25
+    backend: kdtree
 output:
   overlays: true
   overlay_frames: 2

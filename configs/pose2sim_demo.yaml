@@ -14,12 +14,16 @@ hull:
 body:
   num_points: 3000
   hull_volume_factor: 1.45  # a 4-view hull holds phantom volume; best IoU of 1.3/1.45/1.6 with the refined cameras
-icp:
-  init: landmarks          # MediaPipe's 2D landmarks, triangulated: the start pose and an anchor term
-  landmark_weight: 10      # per joint, in units of one point pair
-  temporal_weight: 10      # orientation prior towards the predicted pose: no twist flips, smooth angles
-  iterations: 25
-  elbow_hinge_weight: 0    # the landmarks anchor the wrists here; with the default 20: IoU 0.806/0.807/0.813/0.802
+track:
+  first_frame:
+    init: landmarks          # MediaPipe's 2D landmarks, triangulated: the start pose and an anchor term
+  landmarks:
+    weight: 10               # per joint, in units of one point pair
+  terms:
+    temporal_weight: 10      # orientation prior towards the predicted pose: no twist flips, smooth angles
+    elbow_hinge_weight: 0    # the landmarks anchor the wrists here; with the default 20: IoU 0.806/0.807/0.813/0.802
+  solve:
+    iterations: 25
 output:
   overlays: true
   overlay_frames: 3

@@ -2,7 +2,7 @@
 
 The reference (baseline) is what one writes first: per frame and per iteration, rebuild a
 scipy k-d tree on the hull, query it, form the dense (3M + 3J) x 90 Jacobian
-(:func:`torchmocap.track.icp.jacobian`), and solve its normal equations. Both run the same number of
+(:func:`torchmocap.track.terms.jacobian`), and solve its normal equations. Both run the same number of
 iterations (convergence tests off) on the same data, in the same run, so the ratio is fair.
 
 Usage::
@@ -24,17 +24,9 @@ import torch
 
 from torchmocap.utils import torch_threads
 from torchmocap.track.correspond import Correspondences
-from torchmocap.track.icp import (
-    ICPOptions,
-    apply_increment,
-    forward_kinematics,
-    jacobian,
-    procedural_body,
-    residuals,
-    segment_centroids,
-    solve_pose,
-    transform_points,
-)
+from torchmocap.synthetic.procedural import forward_kinematics, procedural_body
+from torchmocap.track import apply_increment, jacobian, residuals, segment_centroids, solve_pose, transform_points
+from torchmocap.track.options import SolveOptions
 from torchmocap.names import NUM_SEGMENTS
 
 S = NUM_SEGMENTS
@@ -138,7 +130,9 @@ def run(devices: list[str], quick: bool = False, threads: int | None = 1) -> lis
                 for nn in backends:
                     if nn == "brute" and B > 1 and not device.startswith("cuda"):
                         continue  # O(M N) per iteration: a GPU backend; one frame on the CPU is enough
-                    opt = ICPOptions(nn=nn, max_iterations=iters, xtol=0.0, ftol=0.0)
+                    # no gate and no normal test (the procedural hull has no normals); damping 1e-4
+                    opt = SolveOptions(backend=nn, iterations=iters, xtol=0.0, ftol=0.0, damping=1e-4,
+                                       max_distance=math.inf, max_normal_angle_deg=None, nn_voxel_size=0.02)
                     reps = repeats if B == 1 else 1
                     sec = _time(lambda: solve_pose(pts, lab, jts, hull, init_poses=init, options=opt), reps, device)
                     rec = {

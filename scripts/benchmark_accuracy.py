@@ -1,7 +1,7 @@
 """Accuracy benchmark: the whole pipeline on a grid of synthetic captures, against their truth.
 
 The grid is subjects x motions x {4, 8} cameras x {clean, noisy}, plus hard-joint rows
-(``icp.hard_joints=true``) on the 8-camera clean cells, each compared with the same cell tracked
+(``track.terms.hard_joints=true``) on the 8-camera clean cells, each compared with the same cell tracked
 with soft joints. It is split once, here, before any tuning, into a TUNING part (subjects and
 motions one may look at while choosing parameters) and a HELD-OUT part (other subjects, other
 motions, reported as their own rows). Everything is seeded; a cell is fully defined by its name.
@@ -251,7 +251,7 @@ def run_cell(cell: Cell, out: Path, repo: Repository, config: Optional[str | Pat
                    clothing_m=info["clothing_m"])
         ov = [*BASE_OVERRIDES, *overrides]
         if cell.joints == "hard":
-            ov.append("icp.hard_joints=true")
+            ov.append("track.terms.hard_joints=true")
         cfg = load_config(config, ov)
         rec["config"] = str(config) if config else None
         rec["overrides"] = ov
@@ -445,7 +445,7 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
          "- noise: clean = none; noisy = preset `mild` (sensor σ 2 grey levels, calibration 0.1° / 2 mm / 0.2 % "
          "focal, 5 mm clothing, floor shadow 0.3)",
          f"- pipeline config: `{Path(config).name if config else 'defaults'}` + "
-         f"`{' '.join([*BASE_OVERRIDES, *overrides])}`; hard-joint rows add `icp.hard_joints=true`",
+         f"`{' '.join([*BASE_OVERRIDES, *overrides])}`; hard-joint rows add `track.terms.hard_joints=true`",
          "- seeds: the scene and noise seed is crc32(subject/motion); the chain seed is the subject index", "",
          "## Aggregates (pooled over cells)", "",
          "| split | cameras | noise | joints | cells | joint error (mm) | knee flexion (°) | "
@@ -535,7 +535,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--no-hard", action="store_true", help="skip the hard-joint rows")
     ap.add_argument("--config", default=None, help="pipeline YAML (default: the package's configs/demo.yaml)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="pipeline override (repeatable), e.g. --set icp.w_joint=5")
+                    help="pipeline override (repeatable), e.g. --set track.terms.w_joint=5")
     ap.add_argument("--subjects", type=int, nargs="+", default=None,
                     help="only these subjects of the split (repository indices)")
     ap.add_argument("--motions", nargs="+", default=None, help="only these motions of the split")

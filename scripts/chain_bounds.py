@@ -8,7 +8,7 @@ tracking:
 
 1. ``offset``: the mean displacement of the 14 joints (mm);
 2. ``SCoRE on the true poses``: the functional joint centres
-   (:func:`torchmocap.track.icp.functional_joints`, the refinement the tracker runs) estimated from the
+   (:func:`torchmocap.track.chain.functional_joints`, the refinement the tracker runs) estimated from the
    subject's *true* segment poses, starting from the source body's joints, for several prior
    weights: the mean error left (mm) is what the cell's motion cannot reveal (a hinge's axis
    direction, a joint that hardly moves) even with perfect tracking;
@@ -46,7 +46,7 @@ def bounds(capture: Path, repository=None) -> dict:
     from torchmocap import names
     from torchmocap.body import load_repository
     from torchmocap.errors import TorchmocapError
-    from torchmocap.track.icp import functional_joints
+    from torchmocap.track import functional_joints
     from torchmocap.kinematics import angles_from_poses
 
     for f in ("truth/segment_poses.npz", "subject.json"):

@@ -2,7 +2,7 @@
 
 A tracked segment is the selected model's, not the subject's, so it sits on the subject's segment
 with some constant misregistration: a different body fitted to the same surface. What matters
-for the joint centres that SCoRE (:func:`torchmocap.track.icp.functional_joints`) reads from the
+for the joint centres that SCoRE (:func:`torchmocap.track.chain.functional_joints`) reads from the
 segments' relative motion is how much that misregistration *changes* from frame to frame. For
 each segment s this script forms
 

@@ -142,7 +142,7 @@ def _blazepose(rig, seed: int):
     X = torch.zeros(33, 3, dtype=F64)
     X[:, 2] = torch.linspace(1.7, 0.05, 33, dtype=F64)
     X[:, 0] = 0.05 * torch.randn(33, generator=g, dtype=F64)
-    from torchmocap.track.init_pose import _SWAP
+    from torchmocap.landmarks import _SWAP
 
     sides = torch.zeros(33, dtype=F64)
     for k in range(33):
@@ -156,7 +156,7 @@ def _blazepose(rig, seed: int):
 
 
 def test_landmark_correspondences_undo_a_left_right_swap():
-    from torchmocap.track.init_pose import _SWAP
+    from torchmocap.landmarks import _SWAP
 
     rig = ring_rig(4, dtype=F64)
     T = 3

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from torchmocap.cameras import ring_rig
-from torchmocap.contours import contour_rays, ray_correspondences, rays_near_hull
+from torchmocap.contours import contour_rays, rays_near_hull
+from torchmocap.track.correspond import ray_correspondences
 
 F64 = torch.float64
 

@@ -10,23 +10,22 @@ import torch
 from torchmocap.utils import torch_threads
 from torchmocap.track.correspond import Correspondences
 from torchmocap.errors import ConfigError, ShapeError
-from torchmocap.track.icp import (
-    ICPOptions,
+from torchmocap.synthetic.procedural import forward_kinematics, procedural_body
+from torchmocap.track import (
     anchor_terms,
     Tracker,
-    TrackerOptions,
     apply_increment,
     consistent_chain,
-    forward_kinematics,
     jacobian,
     joint_predictions,
     normal_equations,
-    procedural_body,
     residuals,
     segment_centroids,
     solve_pose,
     transform_points,
 )
+from torchmocap.track.options import FirstFrameOptions, SolveOptions
+from _track_options import solve_options, term_options, track_options
 from torchmocap.names import NUM_JOINTS, NUM_SEGMENTS, SEGMENT_INDEX
 
 F64 = torch.float64
@@ -202,7 +201,7 @@ def test_skinned_points_recover_a_skinned_pose():
     truth = _random_pose(body, B, seed=2, spread=0.3)
     hull = lbs(truth, body.points, W)
     init = _perturb(body, truth, seed=5, angle_deg=5.0, shift=0.03)
-    opt = ICPOptions(max_iterations=80, symmetric=True, xtol=1e-10)
+    opt = solve_options(iterations=80, symmetric=True, xtol=1e-10)
     sk = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt, blend=blend)
     rg = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
     p_err = (lbs(sk.poses, body.points, W) - hull).norm(dim=-1)
@@ -221,7 +220,7 @@ def test_exact_recovery_batched_equals_loop():
     truth = _random_pose(body, B, seed=2)
     hull = transform_points(truth, body.points, body.labels)
     init = _perturb(body, truth, seed=5)
-    opt = ICPOptions(max_iterations=80, symmetric=True, xtol=1e-10)
+    opt = solve_options(iterations=80, symmetric=True, xtol=1e-10)
     sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
     t_err = (sol.poses[..., :3, 3] - truth[..., :3, 3]).norm(dim=-1)
     p_err = (transform_points(sol.poses, body.points, body.labels) - hull).norm(dim=-1)
@@ -249,7 +248,7 @@ def test_soft_joints_beat_hard_joints():
     wrong = body.joints + 0.02 * _unit(torch.randn(NUM_JOINTS, 3, generator=g, dtype=F64))
     out = {}
     for name, w in (("soft", 1.0), ("hard", 1e6)):
-        sol = solve_pose(body.points, body.labels, wrong, hull, init_poses=truth, options=ICPOptions(w_G=w, max_iterations=30))
+        sol = solve_pose(body.points, body.labels, wrong, hull, init_poses=truth, options=solve_options(iterations=30), terms=term_options(w_joint=w))
         rot = roma.rotmat_geodesic_distance(sol.poses[..., :3, :3], truth[..., :3, :3])
         out[name] = (sol.rms.mean().item(), rot.mean().item(), sol.joint_mismatch.mean().item())
     print(f"soft: rms {out['soft'][0]:.2e} m, rot err {out['soft'][1]:.2e} rad, mismatch {out['soft'][2]:.3f} m")
@@ -273,7 +272,7 @@ def test_tracking_walk_with_a_different_model():
     hull, gt = _walk_data(T)
     # A different model: another surface sample, 2 % larger.
     model = procedural_body(3000, seed=2, scale=1.02)
-    tracker = Tracker(model.points, model.labels, model.joints)
+    tracker = Tracker(model.points, model.labels, model.joints, options=track_options())
     res = tracker.track(hull)
     err = (res.joint_centers - gt).norm(dim=-1)
     print(f"joint-centre error: mean {err.mean() * 1000:.1f} mm, max {err.max() * 1000:.1f} mm; rms {res.rms.mean() * 1000:.1f} mm")
@@ -292,7 +291,7 @@ def _ray_cast_masks(poses: torch.Tensor, rig) -> torch.Tensor:
     """(T, C, H, W) exact masks of the posed ellipsoid body of ``procedural_body`` (scale 1):
     each pixel centre's ray is intersected with every segment's ellipsoid (an independent,
     analytic renderer)."""
-    from torchmocap.track.icp import procedural_ellipsoids
+    from torchmocap.synthetic.procedural import procedural_ellipsoids
 
     c0, R0, semi = procedural_ellipsoids()
     W, H = int(rig.sizes[0, 0]), int(rig.sizes[0, 1])
@@ -335,9 +334,9 @@ def test_tracking_a_carved_hull_with_a_different_model():
     tracked in the accuracy benchmark (issue 7), where the subject's own chain dominates."""
     truth, truth_body, _, _, sp = _carved_walk(8)
     model = procedural_body(3000, seed=2, scale=1.02)
-    icp = ICPOptions(max_distance=0.10, max_normal_angle=math.radians(45))
+    solve = solve_options(max_distance=0.10, max_normal_angle_deg=45)
     res = Tracker(model.points, model.labels, model.joints, normals=model.normals,
-                  options=TrackerOptions(icp=icp)).track(sp.points, sp.lengths, sp.normals)
+                  options=track_options(solve)).track(sp.points, sp.lengths, sp.normals)
     err = (res.joint_centers - joint_predictions(truth, truth_body.joints)[0]).norm(dim=-1)
     print(f"carved hull: {sp.lengths.tolist()} points; joint-centre error mean {err.mean() * 1000:.1f} mm, "
           f"max {err.max() * 1000:.1f} mm")
@@ -357,9 +356,9 @@ def test_contour_rays_pull_the_arms_out_of_a_four_camera_hull():
     gt = joint_predictions(truth, truth_body.joints)[0]
     err = {}
     for w in (0.0, 3.0):
-        icp = ICPOptions(max_distance=0.10, max_normal_angle=math.radians(45), ray_weight=w)
+        solve, terms = solve_options(max_distance=0.10, max_normal_angle_deg=45), term_options(silhouette_weight=w)
         res = Tracker(model.points, model.labels, model.joints, normals=model.normals,
-                      options=TrackerOptions(icp=icp)).track(
+                      options=track_options(solve, terms)).track(
             sp.points, sp.lengths, sp.normals, rays=contour_rays(masks, rig, 100) if w else None)
         assert res.valid.all()
         err[w] = (res.joint_centers - gt).norm(dim=-1)
@@ -375,7 +374,7 @@ def test_hard_joint_mode_holds_joints():
     T = 4
     hull, _ = _walk_data(T, n_hull=3000)
     model = procedural_body(1500, seed=2)
-    res = Tracker(model.points, model.labels, model.joints, options=TrackerOptions(hard_joints=True)).track(hull)
+    res = Tracker(model.points, model.labels, model.joints, options=track_options(terms=term_options(hard_joints=True))).track(hull)
     assert res.valid.all()
     assert res.joint_mismatch.max() < 1e-3
 
@@ -389,7 +388,7 @@ def test_empty_and_sparse_frames_keep_previous_pose():
     hull = hull.clone()
     hull[3, :200] = float("nan")  # some broken points are ignored
     model = procedural_body(1500, seed=2)
-    res = Tracker(model.points, model.labels, model.joints, options=TrackerOptions(min_points=50)).track(hull, lengths)
+    res = Tracker(model.points, model.labels, model.joints, options=track_options(frames={"min_points": 50})).track(hull, lengths)
     assert res.valid.tolist() == [True, True, False, True, False, True]
     assert torch.equal(res.soft_poses[2], res.soft_poses[1])
     assert torch.equal(res.soft_poses[4], res.soft_poses[3])
@@ -402,9 +401,9 @@ def test_empty_and_sparse_frames_keep_previous_pose():
 def test_first_frame_empty_and_no_points_at_all():
     model = procedural_body(600)
     hull = torch.zeros(2, 5, 3, dtype=F64)
-    res = Tracker(model.points, model.labels, model.joints).track(hull, torch.zeros(2, dtype=torch.long))
+    res = Tracker(model.points, model.labels, model.joints, options=track_options()).track(hull, torch.zeros(2, dtype=torch.long))
     assert not res.valid.any() and torch.isfinite(res.poses).all()
-    sol = solve_pose(model.points, model.labels, model.joints, hull, torch.zeros(2, dtype=torch.long))
+    sol = solve_pose(model.points, model.labels, model.joints, hull, torch.zeros(2, dtype=torch.long), options=solve_options())
     assert torch.isfinite(sol.poses).all() and (sol.num_pairs == 0).all()
     assert not torch.isnan(sol.rms).any()
 
@@ -415,7 +414,7 @@ def test_broken_sample_does_not_disturb_the_batch():
     hull = transform_points(truth, body.points, body.labels).clone()
     init = _perturb(body, truth, seed=2, angle_deg=3, shift=0.01)
     hull[1] = float("nan")  # a broken frame: no usable point
-    sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init)
+    sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=solve_options())
     for x in (sol.poses, sol.joint_mismatch, sol.cost):
         assert torch.isfinite(x).all()
     assert int(sol.num_pairs[1]) == 0 and math.isinf(sol.rms[1].item())
@@ -423,7 +422,7 @@ def test_broken_sample_does_not_disturb_the_batch():
     a_p, a_c = joint_predictions(init[1:2], body.joints)
     assert sol.joint_mismatch[1].sum() <= (a_p - a_c).norm(dim=-1).sum()
     for b in (0, 2):
-        one = solve_pose(body.points, body.labels, body.joints, hull[b:b + 1], init_poses=init[b:b + 1])
+        one = solve_pose(body.points, body.labels, body.joints, hull[b:b + 1], init_poses=init[b:b + 1], options=solve_options())
         torch.testing.assert_close(one.poses[0], sol.poses[b], atol=1e-9, rtol=0)
 
 
@@ -463,7 +462,7 @@ def test_anchors_at_the_true_joints_keep_exact_recovery():
     init = _perturb(body, truth, seed=5)
     y = joint_predictions(truth, body.joints)[0]
     w = torch.full((2, NUM_JOINTS), 50.0, dtype=F64)
-    opt = ICPOptions(max_iterations=80, symmetric=True, xtol=1e-10)
+    opt = solve_options(iterations=80, symmetric=True, xtol=1e-10)
     sol = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt,
                      anchors=y, anchor_weights=w)
     r_err = roma.rotmat_geodesic_distance(sol.poses[..., :3, :3], truth[..., :3, :3])
@@ -492,7 +491,7 @@ def test_anchors_pull_a_segment_the_points_leave_free():
     w = torch.zeros(1, NUM_JOINTS, dtype=F64)
     w[0, JOINT_INDEX["left_wrist"]] = w[0, JOINT_INDEX["left_elbow"]] = 50.0
     # the 5 cm gate rejects the forearm's points, whose nearest hull points are on other segments
-    opt = ICPOptions(max_iterations=40, max_distance=0.05)
+    opt = solve_options(iterations=40, max_distance=0.05)
     wrist = JOINT_INDEX["left_wrist"]
     free = solve_pose(body.points, body.labels, body.joints, hull, init_poses=truth, options=opt)
     held = solve_pose(body.points, body.labels, body.joints, hull, init_poses=truth, options=opt,
@@ -510,7 +509,7 @@ def test_orientation_prior_holds_the_predicted_orientations():
     truth = _random_pose(body, 1, seed=3)
     hull = transform_points(truth, body.points, body.labels)
     init = _perturb(body, truth, seed=8, angle_deg=8, shift=0.02)
-    opt = ICPOptions(max_iterations=60, xtol=1e-10)
+    opt = solve_options(iterations=60, xtol=1e-10)
     rot = lambda p, q: roma.rotmat_geodesic_distance(p[..., :3, :3], q[..., :3, :3]).max()  # noqa: E731
     free = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
     held = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt,
@@ -542,17 +541,17 @@ def test_tracker_starts_from_given_poses_and_restarts():
         h = torch.atan2(fwd[:, 1], fwd[:, 0])
         return (torch.remainder(h - torch.tensor(yaws, dtype=F64) + math.pi, 2 * math.pi) - math.pi).abs()
 
-    plain = Tracker(model.points, model.labels, model.joints, options=TrackerOptions(constant_velocity=False))
+    plain = Tracker(model.points, model.labels, model.joints, options=track_options(frames={"constant_velocity": False}))
     res = plain.track(hull, start_poses=start)
     assert not any("hypotheses" in w for w in res.warnings)  # the start pose was used
     assert heading_err(res)[:2].max() < math.radians(5)
     assert heading_err(res)[2] > math.radians(90)  # from the previous pose: lost
     rs = Tracker(model.points, model.labels, model.joints,
-                 options=TrackerOptions(constant_velocity=False, restart=True)).track(hull, start_poses=start)
+                 options=track_options(frames={"constant_velocity": False}, landmarks={"restart": True})).track(hull, start_poses=start)
     assert heading_err(rs).max() < math.radians(5)
     # warm_start: every frame from its own start pose alone, the half turn included
     ws = Tracker(model.points, model.labels, model.joints,
-                 options=TrackerOptions(constant_velocity=False, warm_start=True)).track(hull, start_poses=start)
+                 options=track_options(frames={"constant_velocity": False})).track(hull, start_poses=start, warm_start=True)
     assert heading_err(ws).max() < math.radians(5)
     assert not any("hypotheses" in w for w in ws.warnings)
     with pytest.raises(ShapeError, match="start_poses"):
@@ -583,8 +582,8 @@ def test_per_frame_coarse_stage_follows_a_fast_arm():
     wrist = JOINT_INDEX["right_wrist"]
     err = {}
     for k, keep in ((0, 0), (10, 0), (10, 1000)):  # (coarse iterations, hull points it uses)
-        o = TrackerOptions(icp=ICPOptions(max_distance=0.1, max_iterations=25), frame_coarse_iterations=k,
-                           frame_coarse_points=keep)
+        o = track_options(solve_options(max_distance=0.1, iterations=25),
+                          frames={"coarse_iterations": k, "coarse_points": keep})
         res = Tracker(model.points, model.labels, model.joints, options=o).track(hull)
         err[k, keep] = (res.joint_centers - gt).norm(dim=-1)
         print(f"coarse {k} ({keep or 'all'} hull points): right wrist {(err[k, keep][:, wrist] * 1000).round().tolist()} mm")
@@ -601,7 +600,7 @@ def test_yaw_hypotheses_when_standing_still():
     R[0, 0] = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, yaw], dtype=F64))
     truth = forward_kinematics(R, torch.tensor([[1.0, -0.5, 0.0]], dtype=F64), body.joints)
     hull = transform_points(truth, body.points, body.labels).expand(2, -1, -1)
-    res = Tracker(model.points, model.labels, model.joints, ).track(hull)
+    res = Tracker(model.points, model.labels, model.joints,options=track_options() ).track(hull)
     assert any("hypotheses" in w for w in res.warnings)
     # Heading of the pelvis's forward axis (+X in the rest pose).
     fwd = res.poses[:, 0, :2, 0]
@@ -637,7 +636,7 @@ def test_backends_give_the_same_solution():
     hull = transform_points(truth, procedural_body(3000, seed=4).points, procedural_body(3000, seed=4).labels)
     init = _perturb(body, truth, seed=1, angle_deg=3, shift=0.01)
     sols = {
-        nn: solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=ICPOptions(nn=nn, voxel_size=0.01))
+        nn: solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=solve_options(backend=nn, nn_voxel_size=0.01))
         for nn in ("kdtree", "brute", "voxel")
     }
     torch.testing.assert_close(sols["brute"].poses, sols["kdtree"].poses, atol=1e-9, rtol=0)
@@ -657,7 +656,7 @@ def test_neighbour_cache_changes_nothing(nn):
     hull = transform_points(truth, subject.points, subject.labels)
     init = _perturb(body, truth, seed=6, angle_deg=5, shift=0.02)
     sols = [
-        solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=ICPOptions(nn=nn, cache_nn=c, max_iterations=12))
+        solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=solve_options(backend=nn, cache_nn=c, iterations=12))
         for c in (True, False)
     ]
     torch.testing.assert_close(sols[0].poses, sols[1].poses, atol=1e-12, rtol=0)
@@ -668,17 +667,17 @@ def test_input_errors():
     body = procedural_body(300)
     hull = torch.zeros(1, 10, 3, dtype=F64)
     with pytest.raises(ShapeError, match="labels"):
-        solve_pose(body.points, body.labels + 20, body.joints, hull)
+        solve_pose(body.points, body.labels + 20, body.joints, hull, options=solve_options())
     with pytest.raises(ShapeError, match="hull"):
-        solve_pose(body.points, body.labels, body.joints, hull[0])
+        solve_pose(body.points, body.labels, body.joints, hull[0], options=solve_options())
     with pytest.raises(ShapeError, match="joints"):
-        solve_pose(body.points, body.labels, body.joints[:5], hull)
+        solve_pose(body.points, body.labels, body.joints[:5], hull, options=solve_options())
     with pytest.raises(ConfigError, match="kdtree"):
-        solve_pose(body.points, body.labels, body.joints, hull, options=ICPOptions(nn="octree"))
+        solve_pose(body.points, body.labels, body.joints, hull, options=SolveOptions(backend="octree"))
     with pytest.raises(ValueError, match="init_poses"):
-        solve_pose(body.points, body.labels, body.joints, hull, init_poses=torch.full((1, S, 4, 4), float("nan"), dtype=F64))
+        solve_pose(body.points, body.labels, body.joints, hull, init_poses=torch.full((1, S, 4, 4), float("nan"), dtype=F64), options=solve_options())
     with pytest.raises(ConfigError, match="init"):
-        TrackerOptions(init="magic")
+        FirstFrameOptions(init="magic")
 
 
 def test_blend_of_the_wrong_length_is_refused():
@@ -687,7 +686,7 @@ def test_blend_of_the_wrong_length_is_refused():
     M = body.points.shape[0]
     with pytest.raises(ShapeError, match="blend"):
         solve_pose(body.points, body.labels, body.joints, hull,
-                   blend=(body.labels[:-1], torch.zeros(M - 1, dtype=F64)))
+                   blend=(body.labels[:-1], torch.zeros(M - 1, dtype=F64)), options=solve_options())
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")
@@ -696,7 +695,7 @@ def test_cuda_matches_cpu():
     truth = _random_pose(body, 4, seed=2)
     hull = transform_points(truth, body.points, body.labels)
     init = _perturb(body, truth, seed=5, angle_deg=5, shift=0.02)
-    opt = ICPOptions(nn="brute", max_iterations=40, symmetric=True)
+    opt = solve_options(backend="brute", iterations=40, symmetric=True)
     cpu = solve_pose(body.points, body.labels, body.joints, hull, init_poses=init, options=opt)
     dev = torch.device("cuda")
     gpu = solve_pose(body.points.to(dev), body.labels.to(dev), body.joints.to(dev), hull.to(dev), init_poses=init.to(dev), options=opt)
@@ -718,7 +717,7 @@ def test_functional_joints_find_a_ball_joint_and_a_hinge_axis():
     found wherever the model put it; for a hinge (the right knee, turned about one axis) the
     motion fixes only the two directions across the axis, and the prior keeps the model's value
     along it."""
-    from torchmocap.track.icp import functional_joints
+    from torchmocap.track import functional_joints
     from torchmocap.names import JOINT_INDEX, JOINT_PAIRS
 
     g = torch.Generator().manual_seed(4)

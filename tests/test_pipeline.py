@@ -33,7 +33,7 @@ T = 6
 CAMERAS = 4
 SIZE = (320, 240)
 FAST = ["hull.voxel_size=0.02", "output.overlays=true", "output.overlay_frames=1", "body.num_points=1500",
-        "icp.iterations=8", "icp.first_frame_iterations=20"]
+        "track.solve.iterations=8", "track.first_frame.iterations=20"]
 
 
 def run_cli(argv) -> int:
@@ -125,6 +125,14 @@ def test_run_writes_every_file(run_folder, capture):
     # joint, so the repository joints carried by the poses lie near them, not on them (measured
     # <= 10 mm); 3 cm still catches a mis-ordered joint (neighbours are >= 10 cm apart) or a unit bug
     assert np.linalg.norm(posed - jc, axis=-1).max() < 0.03
+    # ... and the run folder gives its joint centres back exactly: the midpoints of the soft poses'
+    # two predictions of the rest joints that tracking used (scaled and refined)
+    with np.load(out / "segment_poses.npz") as z:
+        soft, q = z["soft_poses"], z["rest_joints"]
+    pairs = np.asarray(names.JOINT_PAIRS)
+    pred = np.einsum("tjpik,jpk->tjpi", soft[:, :, :3, :3][:, pairs], np.stack([q, q], 1)) + soft[:, :, :3, 3][:, pairs]
+    np.testing.assert_allclose(0.5 * (pred[:, :, 0] + pred[:, :, 1]), jc, rtol=0, atol=1e-6)
+    assert np.abs(q - body.joints.numpy()).max() > 1e-4  # the refined joints, not the repository's
     assert set(rep["joint_mismatch_m"]) == set(names.JOINTS)
     assert len(rep["residual_rms_m"]) == T and all(np.isfinite(rep["residual_rms_m"]))
     for c, v in rep["silhouette_iou_mean"].items():
@@ -146,7 +154,7 @@ def test_run_writes_every_file(run_folder, capture):
     from torchmocap.config import load_config
 
     cfg = load_config(out / "config.yaml")
-    assert cfg.icp.iterations == 8 and cfg.body.num_points == 1500 and cfg.output.overlay_frames == 1
+    assert cfg.track.solve.iterations == 8 and cfg.body.num_points == 1500 and cfg.output.overlay_frames == 1
 
 
 def test_joint_centres_match_the_truth(run_folder, capture):
@@ -354,7 +362,7 @@ def test_calibration_refinement_without_mediapipe_is_one_line(capture, tmp_path,
 
 
 def test_skinned_model_points_carry_the_models_skin_weights():
-    # icp.skinning: each point blends its two heaviest segments with the model's own weights
+    # track.terms.skinning: each point blends its two heaviest segments with the model's own weights
     import torch
 
     from torchmocap.body import load_repository
@@ -362,9 +370,9 @@ def test_skinned_model_points_carry_the_models_skin_weights():
     from torchmocap.pipeline import Pipeline
 
     model = load_repository().model(40, dtype=torch.float64)
-    rigid = Pipeline(load_config(None, ["icp.skinning=false"]), progress=False).model_points(model)
+    rigid = Pipeline(load_config(None, ["track.terms.skinning=false"]), progress=False).model_points(model)
     assert rigid[3] is None
-    pipe = Pipeline(load_config(None, ["icp.skinning=true", "body.min_skin_weight=0", "body.num_points=4000"]),
+    pipe = Pipeline(load_config(None, ["track.terms.skinning=true", "body.min_skin_weight=0", "body.num_points=4000"]),
                     progress=False)
     pts, nrm, lab, (sec, w) = pipe.model_points(model)
     assert pts.shape == (4000, 3) and sec.shape == lab.shape == w.shape == (4000,)

@@ -12,6 +12,7 @@ import pytest
 import roma
 import torch
 
+from torchmocap import landmarks as LMK
 from torchmocap.track import init_pose as IP
 from torchmocap import names
 from torchmocap.cameras import ring_rig
@@ -32,13 +33,13 @@ def _landmarks_3d(seed: int = 0) -> torch.Tensor:
             "ear": (-0.02, 0.08, 1.60)}
     for part, (x, y, z) in spec.items():
         for s, sg in side.items():
-            X[IP.LM[f"{s}_{part}"]] = torch.tensor([x, sg * y, z], dtype=F64)
-    X[IP.LM["nose"]] = torch.tensor([0.10, 0.0, 1.58], dtype=F64)
+            X[LMK.LM[f"{s}_{part}"]] = torch.tensor([x, sg * y, z], dtype=F64)
+    X[LMK.LM["nose"]] = torch.tensor([0.10, 0.0, 1.58], dtype=F64)
     return X
 
 
 def _swap_image_labels(px: torch.Tensor) -> torch.Tensor:
-    return px[torch.as_tensor(IP._SWAP)]
+    return px[torch.as_tensor(LMK._SWAP)]
 
 
 def test_triangulation_recovers_points_and_undoes_label_swaps():
@@ -50,7 +51,7 @@ def test_triangulation_recovers_points_and_undoes_label_swaps():
     px_obs = px.clone()
     px_obs[1] = _swap_image_labels(px[1])
     px_obs[3] = _swap_image_labels(px[3])
-    Y, err, swapped = IP.triangulate_landmarks(px_obs, vis, rig)
+    Y, err, swapped = LMK.triangulate_landmarks(px_obs, vis, rig)
     assert swapped.tolist() == [False, True, False, True]
     torch.testing.assert_close(Y, X, atol=1e-6, rtol=0)
     assert float(err.max()) < 1e-4
@@ -61,7 +62,7 @@ def test_triangulation_settles_the_global_mirror_with_the_nose():
     X = _landmarks_3d(1)
     px, _ = rig.project(X)
     px_all = torch.stack([_swap_image_labels(p) for p in px])  # every view swapped
-    Y, _, swapped = IP.triangulate_landmarks(px_all, torch.ones(4, 33, dtype=F64), rig)
+    Y, _, swapped = LMK.triangulate_landmarks(px_all, torch.ones(4, 33, dtype=F64), rig)
     assert swapped.all()
     torch.testing.assert_close(Y, X, atol=1e-6, rtol=0)
 
@@ -74,11 +75,11 @@ def test_triangulation_needs_two_views():
     from torchmocap.errors import TorchmocapError
 
     with pytest.raises(TorchmocapError, match="1 camera"):
-        IP.triangulate_landmarks(px, vis, rig)
+        LMK.triangulate_landmarks(px, vis, rig)
 
 
 def _rest_joints() -> torch.Tensor:
-    from torchmocap.track.icp import procedural_body
+    from torchmocap.synthetic.procedural import procedural_body
 
     return procedural_body(dtype=F64).joints
 
@@ -117,9 +118,9 @@ def test_joints_from_landmarks_keeps_the_limb_landmarks():
     X = _landmarks_3d()
     J = IP.joints_from_landmarks(X, rest)
     for n in ("left_knee", "right_wrist", "left_hip"):
-        torch.testing.assert_close(J[names.JOINT_INDEX[n]], X[IP.LM[n]])
+        torch.testing.assert_close(J[names.JOINT_INDEX[n]], X[LMK.LM[n]])
     # the lumbar joint lies on the segment from the hips' midpoint to the neck
-    hip = 0.5 * (X[IP.LM["left_hip"]] + X[IP.LM["right_hip"]])
+    hip = 0.5 * (X[LMK.LM["left_hip"]] + X[LMK.LM["right_hip"]])
     a, b = J[names.JOINT_INDEX["lumbar"]] - hip, J[names.JOINT_INDEX["neck"]] - hip
     assert float(torch.linalg.cross(a, b).norm()) < 1e-9 and 0 < float(a @ b) < float(b @ b)
 
@@ -127,7 +128,7 @@ def test_joints_from_landmarks_keeps_the_limb_landmarks():
 # ------------------------------------------------------------------------------ real footage
 @pytest.fixture(scope="module")
 def p2s_run(tmp_path_factory):
-    """The first 10 frames of the real capture through the whole pipeline (``icp.init=landmarks``
+    """The first 10 frames of the real capture through the whole pipeline (``track.first_frame.init=landmarks``
     from configs/pose2sim_demo.yaml), at 2.5 cm voxels."""
     if not DATA.is_dir():
         pytest.skip("../shared/data/pose2sim_demo is absent")
@@ -248,16 +249,16 @@ def test_joint_reprojection_against_projected_landmarks():
     joints = torch.randn(T, names.NUM_JOINTS, 3, generator=g, dtype=F64) * 0.3 + torch.tensor([0, 0, 1.0], dtype=F64)
     px = torch.zeros(T, 4, 33, 2, dtype=F64)
     vis = torch.zeros(T, 4, 33, dtype=F64)
-    for j in IP.LANDMARK_JOINTS:
+    for j in LMK.LANDMARK_JOINTS:
         uv, _ = rig.project(joints[:, names.JOINT_INDEX[j]])  # (C, T, 2)
-        px[:, :, IP.LM[j]] = uv.permute(1, 0, 2)
-        vis[:, :, IP.LM[j]] = 1.0
-    px[1, 2] = px[1, 2, torch.as_tensor(IP._SWAP)]  # frame 1, camera 2: sides swapped
+        px[:, :, LMK.LM[j]] = uv.permute(1, 0, 2)
+        vis[:, :, LMK.LM[j]] = 1.0
+    px[1, 2] = px[1, 2, torch.as_tensor(LMK._SWAP)]  # frame 1, camera 2: sides swapped
     px[2, 0, :, 0] += 10.0  # frame 2, camera 0: 10 px to the right
-    vis[0, 3, IP.LM["left_knee"]] = 0.2  # not visible enough
-    d = IP.joint_reprojection(joints, px, vis, rig)
-    assert d.shape == (T, 4, len(IP.LANDMARK_JOINTS)) == (T, 4, 12)
-    k = IP.LANDMARK_JOINTS.index("left_knee")
+    vis[0, 3, LMK.LM["left_knee"]] = 0.2  # not visible enough
+    d = LMK.joint_reprojection(joints, px, vis, rig)
+    assert d.shape == (T, 4, len(LMK.LANDMARK_JOINTS)) == (T, 4, 12)
+    k = LMK.LANDMARK_JOINTS.index("left_knee")
     assert torch.isnan(d[0, 3, k]) and int(torch.isnan(d).sum()) == 1
     torch.testing.assert_close(d[2, 0], torch.full((12,), 10.0, dtype=F64), atol=1e-9, rtol=0)
     rest = d.clone()

@@ -1,4 +1,4 @@
-"""Soft hinges (torchmocap.track.priors): the block normal equations against jacrev, and the geometry."""
+"""Soft hinges (torchmocap.track.terms): the block normal equations against jacrev, and the geometry."""
 from __future__ import annotations
 
 import math
@@ -6,9 +6,10 @@ import math
 import roma
 import torch
 
-from torchmocap.track.icp import apply_increment, segment_centroids, procedural_body
+from torchmocap.synthetic.procedural import procedural_body
+from torchmocap.track import apply_increment, segment_centroids
 from torchmocap.names import NUM_SEGMENTS, SEGMENT_INDEX
-from torchmocap.track.priors import hinge_angles, hinge_cost, hinge_terms
+from torchmocap.track.terms import hinge_angles, hinge_cost, hinge_terms
 
 F64 = torch.float64
 S = NUM_SEGMENTS
@@ -70,7 +71,7 @@ def test_flexion_is_free_and_other_rotations_cost():
 
 
 def test_pipeline_hinges_for_knees_and_elbows():
-    """icp.knee_hinge_weight / icp.elbow_hinge_weight give thigh->shank and upper arm->forearm
+    """track.terms.knee_hinge_weight / track.terms.elbow_hinge_weight give thigh->shank and upper arm->forearm
     pairs about the proximal segment's medio-lateral rest axis (its anatomical frame's Y); an
     elbow flexed about that axis costs nothing, a forearm turned about its long axis costs."""
     from torchmocap.body import load_repository
@@ -78,16 +79,16 @@ def test_pipeline_hinges_for_knees_and_elbows():
     from torchmocap.pipeline import Pipeline
 
     model = load_repository().model(0).to(dtype=F64)
-    pairs, axes, w = Pipeline(load_config(None, ["icp.knee_hinge_weight=5", "icp.elbow_hinge_weight=7"]),
+    pairs, axes, w = Pipeline(load_config(None, ["track.terms.knee_hinge_weight=5", "track.terms.elbow_hinge_weight=7"]),
                               progress=False).hinges(model)
     si = SEGMENT_INDEX
     assert pairs.tolist() == [[si["left_thigh"], si["left_shank"]], [si["right_thigh"], si["right_shank"]],
                               [si["left_upper_arm"], si["left_forearm"]], [si["right_upper_arm"], si["right_forearm"]]]
     assert w.tolist() == [5.0, 5.0, 7.0, 7.0]
     torch.testing.assert_close(axes, model.rest_frames[pairs[:, 0], :3, 1].to(axes))
-    only_elbows = Pipeline(load_config(None, ["icp.knee_hinge_weight=0"]), progress=False).hinges(model)
+    only_elbows = Pipeline(load_config(None, ["track.terms.knee_hinge_weight=0"]), progress=False).hinges(model)
     assert only_elbows[0].tolist() == pairs[2:].tolist()
-    assert Pipeline(load_config(None, ["icp.knee_hinge_weight=0", "icp.elbow_hinge_weight=0"]),
+    assert Pipeline(load_config(None, ["track.terms.knee_hinge_weight=0", "track.terms.elbow_hinge_weight=0"]),
                     progress=False).hinges(model) is None
     # flex the left elbow by 60 deg about the hinge axis, about the elbow joint: free
     T = torch.eye(4, dtype=F64).repeat(1, S, 1, 1)
@@ -106,7 +107,7 @@ def test_pipeline_hinges_for_knees_and_elbows():
 
 
 def test_pipeline_wrist_spring_holds_the_whole_hand_rotation():
-    """icp.wrist_weight ties two axes (X and Y of the forearm's anatomical frame) between forearm
+    """track.terms.wrist_weight ties two axes (X and Y of the forearm's anatomical frame) between forearm
     and hand: a hand turned by phi about the forearm's long axis Z turns both (cost
     2 w 4 sin^2(phi/2)), one turned about X turns only Y (w 4 sin^2(phi/2)); no turn, no cost."""
     from torchmocap.body import load_repository
@@ -114,7 +115,7 @@ def test_pipeline_wrist_spring_holds_the_whole_hand_rotation():
     from torchmocap.pipeline import Pipeline
 
     model = load_repository().model(0).to(dtype=F64)
-    cfg = load_config(None, ["icp.knee_hinge_weight=0", "icp.elbow_hinge_weight=0", "icp.wrist_weight=3"])
+    cfg = load_config(None, ["track.terms.knee_hinge_weight=0", "track.terms.elbow_hinge_weight=0", "track.terms.wrist_weight=3"])
     pairs, axes, w = Pipeline(cfg, progress=False).hinges(model)
     si = SEGMENT_INDEX
     fl, hl = si["left_forearm"], si["left_hand"]
@@ -137,7 +138,7 @@ def test_pipeline_wrist_spring_holds_the_whole_hand_rotation():
 def test_limit_normal_equations_match_jacrev():
     """The joint-limit term's J^T J, J^T r and cost against jacrev of its residual
     ``sqrt(w) max(0, c - (R_p a) . (R_d b))``, with one limit active and one not."""
-    from torchmocap.track.priors import limit_cost, limit_terms
+    from torchmocap.track.terms import limit_cost, limit_terms
 
     body = procedural_body(300)
     B = 2
@@ -178,13 +179,13 @@ def test_pipeline_limits_follow_the_kinematic_flexion_angle():
     decomposition's small ab/adduction when the two rest frames differ, as at the elbow)."""
     from torchmocap.body import load_repository
     from torchmocap.config import load_config
-    from torchmocap.track.icp import forward_kinematics
+    from torchmocap.synthetic.procedural import forward_kinematics
     from torchmocap.kinematics import angles_from_poses
     from torchmocap.pipeline import Pipeline
-    from torchmocap.track.priors import limit_cost
+    from torchmocap.track.terms import limit_cost
 
     model = load_repository().model(0).to(dtype=F64)
-    cfg = load_config(None, ["icp.limit_weight=4", "icp.knee_min_flexion_deg=-5", "icp.elbow_min_flexion_deg=2"])
+    cfg = load_config(None, ["track.terms.limit_weight=4", "track.terms.knee_min_flexion_deg=-5", "track.terms.elbow_min_flexion_deg=2"])
     lim = Pipeline(cfg, progress=False).limits(model)
     pairs, a, b, c, w = (x.cpu() for x in lim)
     si = SEGMENT_INDEX

@@ -2,7 +2,7 @@
 
 The stages (one module each) are: :mod:`~torchmocap.cameras` and :mod:`~torchmocap.calibration`,
 :mod:`~torchmocap.capture`, :mod:`~torchmocap.silhouettes`, :mod:`~torchmocap.hull`,
-:mod:`~torchmocap.body`, :mod:`~torchmocap.track.icp`, :mod:`~torchmocap.kinematics` and
+:mod:`~torchmocap.body`, :mod:`~torchmocap.track`, :mod:`~torchmocap.kinematics` and
 :mod:`~torchmocap.io`; :class:`~torchmocap.pipeline.Pipeline` chains them.
 """
 from .cameras import CameraRig, ring_rig

@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .errors import ConfigError
+from .track.options import TrackOptions
 
 
 @dataclass
@@ -77,6 +78,10 @@ class HullConfig:
     """Evenly spaced frames carved by the coarse first pass."""
     margin: float = 0.25
     """Padding (m) around the coarse pass's box of the subject."""
+    contour_rays: int = 400
+    """Silhouette contour rays per frame (:mod:`torchmocap.contours`), shared evenly by the cameras,
+    from the carve's full-resolution masks; those that miss the hull by more than two voxels are
+    dropped. The tracker pairs them with the model (``track.terms.silhouette_weight``); 0: none."""
 
 
 @dataclass
@@ -88,10 +93,7 @@ class BodyConfig:
     sex: Optional[str] = None
     """Restrict selection to 'female' or 'male'."""
     num_points: int = 5000
-    """Model surface points used by the ICP. On the benchmark's tuning cells (fifth landing, with
-    the joint refinement) 3000 -> 5000 took 8 cameras from 27.9 to 27.1 mm (clean; every cell
-    better) and 28.0 to 27.4 mm (noisy), 4 cameras from 52.1 to 53.8 mm (clean) and 73.8 to
-    64.5 mm (noisy); 6000 had been worse before that landing's silhouettes (38.7 -> 39.9 mm)."""
+    """Model surface points used by the ICP (what other counts gave: docs/tracking.md)."""
     scale_to_stature: bool = True
     """Scale the selected model uniformly to the hull's stature (the highest hull top over the
     selection frames)."""
@@ -99,156 +101,14 @@ class BodyConfig:
     """The scale stays within 1 ± this."""
     min_skin_weight: float = 0.0
     """ICP model points come only from faces whose vertices all weigh at least this on their own
-    segment (0 = the whole surface). With rigid points (``icp.skinning: false``) 0.8 keeps the skin
-    that blends between segments out, for the soft joints to absorb (the default before the
-    seventh landing); with skinning the blended skin is modelled and the whole surface is used
-    (tuning cells, 8 cameras clean: 0.8 / 0.5 / 0 gave 25.7 / 23.5 / 23.7 mm)."""
+    segment (0 = the whole surface). With rigid points (``track.terms.skinning: false``) a high
+    value keeps the skin that blends between segments out, for the soft joints to absorb; with
+    skinning the blended skin is modelled (measurements: docs/tracking.md)."""
     hull_volume_factor: float = 1.15
     """The hull's volume is divided by this before matching it to model volumes. A visual hull
     over-estimates the body, more with fewer cameras and coarser voxels: 8 ring cameras and 1 cm
     voxels gave 1.12-1.20 on standing repository bodies (tests/test_body.py); the 4-camera
     Pose2Sim demo uses 1.3."""
-
-
-@dataclass
-class ICPConfig:
-    iterations: int = 25
-    """Gauss-Newton iterations per frame (fresh correspondences each). On the benchmark's tuning
-    cells (with the elbow hinge) 15 / 25 / 40 gave 67.4 / 61.2 / 65.6 mm with 8 cameras and
-    129.1 / 118.3 mm (15 / 25) with 4."""
-    w_point: float = 1.0
-    """Weight w_H of the point term."""
-    w_joint: float = 100.0
-    """Global weight w_G of the soft-joint term."""
-    joint_weights: dict[str, float] = field(default_factory=dict)
-    """Per-joint multipliers of w_G, by joint name."""
-    hard_joints: bool = False
-    """Hard-joint mode: w_G = 1e6, for comparison."""
-    backend: str = "kdtree"
-    """Nearest-neighbour backend: kdtree | voxel | brute."""
-    max_distance: float = 0.10
-    """Correspondences farther than this (m) are rejected."""
-    symmetric: bool = False
-    """Also use hull -> model correspondences (pulls the model into the hull's phantom volume)."""
-    max_normal_angle_deg: Optional[float] = 45.0
-    """Reject pairs whose normals differ by more than this (degrees); None: off. Model points on
-    the inner side of an arm lie inside the hull's phantom volume next to the trunk: their nearest
-    hull point faces the other way, and this test drops them."""
-    init: str = "centroid"
-    """First frame: centroid (heading from the centre-of-volume trajectory, hypotheses when the
-    subject does not travel), hypotheses (always try ``heading_hypotheses`` yaws) or landmarks
-    (the MediaPipe segmenter's 2D body landmarks, triangulated: a start pose, and an anchor term
-    in every frame; needs ``silhouettes.method: mediapipe``)."""
-    landmark_weight: float = 20.0
-    """With ``init: landmarks``: weight of the anchor term that pulls each joint's two segment
-    predictions towards the triangulated, smoothed 2D landmarks in every frame (per joint, in
-    units of one point pair's weight; 0: start poses only)."""
-    temporal_weight: float = 0.0
-    """Weight of a temporal prior on each segment's orientation towards the frame's predicted
-    pose (per rad², in units of one point pair; 0: off). It holds the twist of limbs that the
-    surface leaves free, which otherwise flips and makes joint angles jump."""
-    knee_hinge_weight: float = 20.0
-    """Weight of a soft hinge at each knee (:mod:`torchmocap.track.priors`): thigh and shank must turn
-    the knee's flexion axis (the thigh's medio-lateral axis) alike, which leaves flexion free and
-    holds the shank's ab/adduction and twist against the thigh that the surface leaves loose
-    (in units of one point pair per squared unit-vector difference; 0: off)."""
-    elbow_hinge_weight: float = 20.0
-    """The same soft hinge at each elbow: upper arm and forearm turn the elbow's flexion axis (the
-    upper arm's medio-lateral axis) alike. It also holds the forearm's twist (pronation and
-    supination are then not tracked); the wrist's position does not depend on that twist.
-    Chosen on the benchmark's tuning cells (8 cameras, clean): mean joint error 84.0 mm without,
-    74.2 / 67.4 / 73.4 mm at 10 / 20 / 60; 4 cameras 128.0 -> 129.1 mm at 20."""
-    wrist_weight: float = 0.0
-    """Weight of a soft rotational spring at each wrist: forearm and hand turn two axes of the
-    forearm's frame alike, which holds the hand's whole rotation against the forearm (a hull
-    says little about a hand's orientation; in units of one point pair; 0: off). Off: on the
-    benchmark's tuning cells 5 / 20 / 100 gave 43.6 / 43.5 / 43.7 mm against 38.7 with 8
-    cameras (85.9 against 77.0 mm with 4 at 20), though the tracked hands spun by up to 170 deg
-    against the forearms without it."""
-    limit_weight: float = 0.0
-    """Weight of one-sided flexion limits at the knees and elbows: a joint flexed less than
-    ``knee_min_flexion_deg`` / ``elbow_min_flexion_deg`` (over-extended) costs
-    ``w (sin(min) - sin(flexion))^2`` (:func:`torchmocap.track.priors.limit_cost`; in units of one
-    point pair; 0: off). Off: on the benchmark's tuning cells 20 / 100 / 1000 gave 42.4 / 38.8 /
-    43.9 mm against 38.7 with 8 cameras and 76.0 / 77.8 / 88.0 against 77.0 with 4 (a first-frame knee bent
-    -57 deg the wrong way was held at +14 deg, but the error did not fall)."""
-    knee_min_flexion_deg: float = -5.0
-    """The knees' smallest flexion (degrees, negative: hyperextension) under ``limit_weight``."""
-    elbow_min_flexion_deg: float = -5.0
-    """The elbows' smallest flexion (degrees) under ``limit_weight``."""
-    landmark_restart: bool = False
-    """With ``init: landmarks``: solve every frame from both the previous pose and the
-    landmarks' pose, and keep the lower cost."""
-    landmark_smooth: int = 9
-    """With ``init: landmarks``: Savitzky–Golay window (frames, odd) of the landmark smoothing."""
-    landmark_max_error_px: float = 25.0
-    """With ``init: landmarks``: landmarks whose reprojection RMS exceeds this are not used."""
-    heading_hypotheses: int = 8
-    """Yaw hypotheses solved as one batch on the first frame."""
-    first_frame_iterations: int = 40
-    """ICP iterations on the first frame."""
-    first_frame_coarse_iterations: int = 20
-    """Iterations of a coarse first-frame stage (nearly hard joints, symmetric matching, 0.3 m gate)
-    before the regular first-frame solve; 0 turns it off."""
-    first_frame_symmetric: bool = False
-    """Use hull -> model pairs as well in the regular first-frame solve."""
-    constant_velocity: bool = True
-    """Predict each frame from the two before it."""
-    frame_coarse_iterations: int = 10
-    """Iterations of a coarse stage before every later frame's regular solve: nearly hard
-    joints, both matching directions, a ``frame_coarse_distance`` gate and no normal test
-    (0: off). It catches limbs that move farther between frames than ``max_distance`` (a
-    throwing arm at 15 fps moves 10-25 cm). Chosen on the benchmark's tuning cells: 8 cameras
-    clean 61.2 mm without, 40.6 / 40.1 mm with 10 / 20 iterations at a 0.3 m gate, 38.7 mm with
-    10 at 0.2 m; 4 cameras 118.3 -> 78.4 / 77.0 mm (0.3 / 0.2 m)."""
-    frame_coarse_distance: float = 0.2
-    """The gate (m) of that per-frame coarse stage."""
-    frame_coarse_points: int = 0
-    """Hull points that per-frame coarse stage uses (evenly strided, each hull -> model pair
-    weighted by the stride; 0: all of them). The stage makes tracking about 2.5-3x slower (demo:
-    2.1-2.6 -> 5.7-7.3 s); 3000 points: 4.4-5.1 s, tuning cells 38.7 -> 40.3 mm with 8 cameras,
-    77.0 -> 76.7 mm with 4 (within the cells' scatter)."""
-    skinning: bool = True
-    """Pose the ICP's model points by linear blend skinning over their two heaviest segments
-    (the model's own skin weights) instead of rigidly with one segment: the skin near a joint then
-    follows both segments and pulls on both (docs/tracking.md, "Skinned model points"). On the
-    benchmark's tuning cells, with ``body.min_skin_weight`` 0: 8 cameras clean 26.1 -> 23.7 mm,
-    4 cameras clean 44.5 -> 41.3 mm; the pelvis's rotation drift 4.4 -> 2.5 degrees."""
-    refine_joints: int = 1
-    """Passes of functional joint-centre refinement: the joints are re-estimated from the tracked
-    segments' relative motion (SCoRE) and the sequence is tracked again (0: the model's joints).
-    Each pass tracks the sequence once more. On the benchmark's tuning cells (6 per camera count
-    and noise, with the fifth landing's silhouettes) one pass took 8 cameras from 28.9 to
-    27.9 mm (clean; every cell improved) and 28.6 to 28.0 mm (noisy), 4 cameras from 55.2 to
-    52.1 mm (clean) and 75.9 to 73.8 mm (noisy); two passes gave 28.4 mm (8 cameras clean).
-    Before that landing (arms lost in some cells) one pass had made them worse."""
-    refine_joint_scale: float = 0.05
-    """w_G is multiplied by this in the passes whose poses feed the refinement (tuning cells, 8
-    cameras clean: 0.01 / 0.05 / 0.2 gave 27.7 / 27.9 / 28.1 mm, 0.01 losing the first throw cell
-    by 1.4 mm)."""
-    silhouette_weight: float = 2.0
-    """Weight of each silhouette contour ray's pair (:mod:`torchmocap.contours`: the ray through
-    a contour pixel must graze the model; in units of one point pair; 0: off), in the real
-    tracking pass (not the refinement pass). The rays come from the carve's full-resolution
-    masks; those that miss the hull by more than two voxels are dropped; the coarse stages do
-    not use them. Chosen on the benchmark's tuning cells (6 per row, weight 2): 8 cameras clean
-    27.1 -> 26.1 mm, 4 cameras clean 53.8 -> 44.5 (with the rays in the coarse stages too:
-    25.9 and 49.7; noisy, so: 8 cameras 27.4 -> 26.4, 4 cameras 64.5 -> 46.9). An earlier
-    variant from the down-sampled masks: weights 1 / 2 / 5 gave 48.2 / 47.1 / 47.2 mm on
-    subject 57's three 4-camera clean cells, 58.9 without."""
-    silhouette_rays: int = 400
-    """Contour rays per frame with ``silhouette_weight``, shared evenly by the cameras."""
-    refine_warm_start: bool = False
-    """In the passes after the first, start every frame from the previous pass's pose and run
-    only the regular solve (no first-frame alignment, no per-frame coarse stage). On the
-    benchmark's tuning cells: tracking about 1.45x faster and 8 cameras clean 27.1 -> 26.8 mm,
-    but 4 cameras clean worse in 4 of 6 cells (57 throw 76.9 -> 146.3 mm: the real pass keeps
-    what the softer first pass lost), hence off."""
-    joint_prior: float = 0.3
-    """Weight of the model's joint position in that refinement (fixes what the motion leaves open).
-    Tuning cells, 8 cameras clean, one pass: 0.1 / 0.3 / 1.0 gave 28.5 / 27.9 / 28.5 mm."""
-    damping: float = 1e-3
-    """Levenberg damping."""
 
 
 @dataclass
@@ -285,8 +145,50 @@ class RunConfig:
     silhouettes: SilhouetteConfig = field(default_factory=SilhouetteConfig)
     hull: HullConfig = field(default_factory=HullConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
-    icp: ICPConfig = field(default_factory=ICPConfig)
+    track: TrackOptions = field(default_factory=TrackOptions)
     output: OutputConfig = field(default_factory=OutputConfig)
+
+
+#: Keys of the former ``icp`` section (before 0.1.0's layout) and where they live now.
+_RENAMED = {
+    "icp.iterations": "track.solve.iterations",
+    "icp.damping": "track.solve.damping",
+    "icp.backend": "track.solve.backend",
+    "icp.max_distance": "track.solve.max_distance",
+    "icp.symmetric": "track.solve.symmetric",
+    "icp.max_normal_angle_deg": "track.solve.max_normal_angle_deg",
+    "icp.w_point": "track.terms.w_point",
+    "icp.w_joint": "track.terms.w_joint",
+    "icp.joint_weights": "track.terms.joint_weights",
+    "icp.hard_joints": "track.terms.hard_joints",
+    "icp.skinning": "track.terms.skinning",
+    "icp.silhouette_weight": "track.terms.silhouette_weight",
+    "icp.temporal_weight": "track.terms.temporal_weight",
+    "icp.knee_hinge_weight": "track.terms.knee_hinge_weight",
+    "icp.elbow_hinge_weight": "track.terms.elbow_hinge_weight",
+    "icp.wrist_weight": "track.terms.wrist_weight",
+    "icp.limit_weight": "track.terms.limit_weight",
+    "icp.knee_min_flexion_deg": "track.terms.knee_min_flexion_deg",
+    "icp.elbow_min_flexion_deg": "track.terms.elbow_min_flexion_deg",
+    "icp.init": "track.first_frame.init",
+    "icp.heading_hypotheses": "track.first_frame.heading_hypotheses",
+    "icp.first_frame_iterations": "track.first_frame.iterations",
+    "icp.first_frame_coarse_iterations": "track.first_frame.coarse_iterations",
+    "icp.first_frame_symmetric": "track.first_frame.symmetric",
+    "icp.constant_velocity": "track.frames.constant_velocity",
+    "icp.frame_coarse_iterations": "track.frames.coarse_iterations",
+    "icp.frame_coarse_distance": "track.frames.coarse_distance",
+    "icp.frame_coarse_points": "track.frames.coarse_points",
+    "icp.landmark_weight": "track.landmarks.weight",
+    "icp.landmark_restart": "track.landmarks.restart",
+    "icp.landmark_smooth": "track.landmarks.smooth",
+    "icp.landmark_max_error_px": "track.landmarks.max_error_px",
+    "icp.refine_joints": "track.refine.passes",
+    "icp.refine_joint_scale": "track.refine.joint_scale",
+    "icp.refine_warm_start": "track.refine.warm_start",
+    "icp.joint_prior": "track.refine.joint_prior",
+    "icp.silhouette_rays": "hull.contour_rays",
+}
 
 
 def _merge(base: Any, other: Any, source: str) -> Any:
@@ -296,8 +198,30 @@ def _merge(base: Any, other: Any, source: str) -> Any:
         key = getattr(e, "full_key", None) or ""
         msg = str(e).splitlines()[0]
         if "not in struct" in msg or "Key '" in msg and "not" in msg:
-            raise ConfigError(f"{source}: unknown config key '{key}'{_known_keys(base, key)}") from None
+            if key == "icp":
+                raise ConfigError(f"{source}: {_icp_hint(other)}") from None
+            raise ConfigError(f"{source}: unknown config key '{key}'{_renamed(key) or _known_keys(base, key)}") from None
         raise ConfigError(f"{source}: invalid value for '{key}': {msg}") from None
+
+
+def _icp_hint(other: Any) -> str:
+    """The error for a config that still has the former ``icp`` section: each of its keys and where
+    it lives now."""
+    try:
+        sub = OmegaConf.select(other, "icp")
+        olds = [f"icp.{k}" for k in sub.keys()]
+    except Exception:
+        olds = []
+    moves = ", ".join(f"'{k}' -> '{_RENAMED[k]}'" if k in _RENAMED else f"'{k}' (unknown)" for k in olds)
+    return f"unknown config key 'icp': the 'icp' section is now 'track' ({moves or 'see docs/tracking.md'})"
+
+
+def _renamed(key: str) -> str:
+    """A hint for a key of the former ``icp`` section (empty for any other key)."""
+    if key == "icp" or not key.startswith("icp"):
+        return "; the 'icp' section is now 'track' (docs/tracking.md lists its keys)" if key == "icp" else ""
+    new = _RENAMED.get(key)
+    return f"; it is now '{new}'" if new else "; the 'icp' section is now 'track' (docs/tracking.md lists its keys)"
 
 
 def _known_keys(base: Any, key: str) -> str:
@@ -316,7 +240,7 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
 
     Args:
         path: a YAML file with any subset of the fields.
-        overrides: dotted ``key=value`` strings, e.g. ``icp.w_joint=5``.
+        overrides: dotted ``key=value`` strings, e.g. ``track.terms.w_joint=5``.
 
     Raises:
         ConfigError: naming the unknown key or the bad value and where it came from.
@@ -334,6 +258,8 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
     for o in overrides:
         if "=" not in o:
             raise ConfigError(f"override {o!r} is not key=value")
+        if o.split("=", 1)[0] in _RENAMED:
+            raise ConfigError(f"override {o!r}: '{o.split('=', 1)[0]}' is now '{_RENAMED[o.split('=', 1)[0]]}'")
         try:
             dot = OmegaConf.from_dotlist([o])
         except OmegaConfBaseException as e:
@@ -350,8 +276,6 @@ def validate(cfg: RunConfig) -> None:
         "device": (cfg.device.split(":")[0], ("cpu", "cuda")),
         "dtype": (cfg.dtype, ("float32", "float64")),
         "silhouettes.method": (cfg.silhouettes.method, ("auto", "masks", "plate", "median", "mediapipe")),
-        "icp.backend": (cfg.icp.backend, ("kdtree", "voxel", "brute")),
-        "icp.init": (cfg.icp.init, ("centroid", "hypotheses", "landmarks")),
         "calibration.refine": (cfg.calibration.refine, ("none", "landmarks")),
     }
     for key, (val, ok) in choices.items():
@@ -359,6 +283,8 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(f"config key '{key}': {val!r} is not one of {list(ok)}")
     if cfg.hull.voxel_size <= 0:
         raise ConfigError(f"config key 'hull.voxel_size' must be positive, got {cfg.hull.voxel_size}")
+    if cfg.hull.contour_rays < 0:
+        raise ConfigError(f"config key 'hull.contour_rays' must be >= 0, got {cfg.hull.contour_rays}")
     if cfg.calibration.refine_frames < 1:
         raise ConfigError(f"config key 'calibration.refine_frames' must be >= 1, got {cfg.calibration.refine_frames}")
     if cfg.calibration.refine_prior <= 0:
@@ -369,25 +295,16 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError("config key 'hull.bounds' must be [xmin, ymin, zmin, xmax, ymax, zmax]")
     from dataclasses import fields
 
-    from .names import JOINTS
     from .silhouettes import SilhouetteParams
 
     known = {f.name for f in fields(SilhouetteParams)}
     for k in cfg.silhouettes.params:
         if k not in known:
             raise ConfigError(f"unknown config key 'silhouettes.params.{k}'; known: {sorted(known)}")
-
-    if cfg.icp.init == "landmarks" and cfg.silhouettes.method != "mediapipe":
-        raise ConfigError("config key 'icp.init': 'landmarks' needs silhouettes.method=mediapipe (the "
+    # the track node's own values are checked when it is built (TrackOptions.__post_init__)
+    if cfg.track.first_frame.init == "landmarks" and cfg.silhouettes.method != "mediapipe":
+        raise ConfigError("config key 'track.first_frame.init': 'landmarks' needs silhouettes.method=mediapipe (the "
                           f"landmarks come from its pose model), got silhouettes.method={cfg.silhouettes.method!r}")
-    for key in ("knee_hinge_weight", "elbow_hinge_weight", "temporal_weight", "landmark_weight"):
-        if getattr(cfg.icp, key) < 0:
-            raise ConfigError(f"config key 'icp.{key}' must be >= 0, got {getattr(cfg.icp, key)}")
-    if cfg.icp.landmark_smooth > 1 and cfg.icp.landmark_smooth % 2 == 0:
-        raise ConfigError(f"config key 'icp.landmark_smooth' must be odd (or 0/1: off), got {cfg.icp.landmark_smooth}")
-    for j in cfg.icp.joint_weights:
-        if j not in JOINTS:
-            raise ConfigError(f"config key 'icp.joint_weights.{j}': unknown joint; known: {list(JOINTS)}")
 
 
 def to_yaml(cfg: RunConfig) -> str:

@@ -1,4 +1,5 @@
-"""Silhouette contours as 3D rays, and model points that must touch them.
+"""Silhouette contours as 3D rays (the pairing of rays with model points is in
+:func:`torchmocap.track.correspond.ray_correspondences`).
 
 A visual hull is consistent with every silhouette, and so is its *phantom* volume: with few
 cameras the carve leaves wide regions (between the arms and the trunk, between the legs) that no
@@ -27,7 +28,6 @@ from typing import NamedTuple
 import torch
 
 from .cameras import CameraRig
-from .track.correspond import Correspondences
 from .errors import check_shape
 
 
@@ -55,29 +55,6 @@ class ContourRays(NamedTuple):
     def expand(self, B: int) -> "ContourRays":
         """A batch of one expanded to B (views, no copy), e.g. shared by B starts of a solve."""
         return ContourRays(*(x.expand(B, *x.shape[1:]) for x in self))
-
-
-class RayGroup(NamedTuple):
-    """One camera's rays of a batch, gathered once for every correspondence search of a solve
-    (:func:`ray_groups`): ``slots`` (r,) their indices in the batch's R, ``origin`` (B, 3),
-    ``dirs`` (B, r, 3) and ``dirs32`` / ``outward32`` (B, r, 3) float32."""
-
-    slots: torch.Tensor
-    origin: torch.Tensor
-    dirs: torch.Tensor
-    dirs32: torch.Tensor
-    outward32: torch.Tensor
-
-
-def ray_groups(rays: ContourRays, dtype: torch.dtype) -> list[RayGroup]:
-    """The rays of a batch grouped by camera (one host sync), in ``dtype`` and float32."""
-    out = []
-    for c in torch.unique(rays.camera[rays.valid]).tolist():
-        sel = (rays.camera == c).any(0).nonzero().flatten()
-        d = rays.dirs[:, sel]
-        out.append(RayGroup(sel, rays.origins[:, sel[0]].to(dtype), d.to(dtype), d.to(torch.float32),
-                            rays.outward[:, sel].to(torch.float32)))
-    return out
 
 
 _NBR = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
@@ -202,63 +179,3 @@ def rays_near_hull(rays: ContourRays, hull: torch.Tensor, lengths: torch.Tensor 
             near = (d2 < tolerance ** 2) & (along > 0)
             valid[t, sel] &= near.any(-1).to(valid.device)
     return rays._replace(valid=valid)
-
-
-def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: ContourRays,
-                        max_distance: float = float("inf"), min_cos: float = 0.5,
-                        rim_cos: float = 0.5, groups: list[RayGroup] | None = None) -> Correspondences:
-    """Pair every contour ray with the posed model point that grazes it.
-
-    For each ray, among the model points that lie in front of its camera, whose normal is within
-    ``acos(min_cos)`` of the ray's outward direction and that are rim candidates of that camera
-    (``|n · v| < rim_cos`` for the unit view direction v: seen nearly edge-on), the point
-    nearest to the ray line (perpendicular distance) is chosen; the target is the foot of that
-    perpendicular on the ray. The search is brute force over the candidates, in float32 in
-    coordinates centred on the camera (about 1 µm at 4 m).
-
-    Args:
-        points: (B, M, 3) posed model points.
-        normals: (B, M, 3) their unit normals.
-        rays: :class:`ContourRays` with batch B (one frame's rays expanded over a batch).
-        max_distance: pairs farther than this (metres) get weight 0.
-        min_cos: the outward normal test above.
-        rim_cos: the edge-on test above.
-        groups: :func:`ray_groups` of ``rays`` in the points' dtype, when several searches share
-            them (every iteration of a solve); default computed here.
-
-    Returns:
-        :class:`~torchmocap.track.correspond.Correspondences` with P = R pairs (weight 0 on
-        padding, rejected and unmatched rays; ``dist`` inf where unmatched).
-    """
-    B, M = points.shape[:2]
-    R = rays.dirs.shape[1]
-    dev = points.device
-    dt = points.dtype
-    f32 = torch.float32
-    src = torch.zeros(B, R, dtype=torch.long, device=dev)
-    tgt = torch.zeros(B, R, 3, dtype=dt, device=dev)
-    dist = torch.full((B, R), float("inf"), dtype=dt, device=dev)
-    inf = torch.tensor(float("inf"), dtype=f32, device=dev)
-    n32 = normals.to(f32)
-    for sel, o, d64, d, w in (ray_groups(rays, dt) if groups is None else groups):
-        q = (points - o[:, None, :]).to(f32)  # (B, M, 3), centred on the camera (one per group)
-        qq = (q * q).sum(-1)
-        rim = (q * n32).sum(-1).abs() < rim_cos * qq.sqrt()  # (B, M) seen edge-on
-        cand = rim.any(0).nonzero().flatten()
-        if cand.numel() == 0:
-            continue
-        qc, nc, rc = q[:, cand], n32[:, cand], rim[:, cand]
-        along = d @ qc.transpose(1, 2)  # (B, r, m)
-        d2 = qq[:, cand][:, None, :] - along * along
-        ok = (w @ nc.transpose(1, 2) > min_cos) & (along > 0) & rc[:, None, :]
-        best, k = torch.where(ok, d2, inf).min(-1)  # (B, r)
-        # the chosen pairs again in the points' dtype (float32's |q|^2 - along^2 loses ~1 mm)
-        i = cand[k]
-        v = torch.gather(points, 1, i[..., None].expand(-1, -1, 3)) - o[:, None, :]
-        a = (v * d64).sum(-1, keepdim=True)
-        src[:, sel] = i
-        tgt[:, sel] = o[:, None, :] + d64 * a
-        dist[:, sel] = torch.where(torch.isfinite(best), (v - d64 * a).norm(dim=-1),
-                                   torch.full_like(a[..., 0], float("inf")))
-    weight = (rays.valid.to(dev) & torch.isfinite(dist) & (dist <= max_distance)).to(dt)
-    return Correspondences(src, tgt, weight, dist)

@@ -6,7 +6,7 @@ Layout (see ``docs/run_folder.md``)::
     joint_centers.trc   OpenSim markers (Y up, metres)
     angles.csv          frame,time,joint,flexion,adduction,rotation (degrees)
     angles.mot          OpenSim motion file of the same angles
-    segment_poses.npz   poses (T, 15, 4, 4), valid (T,), times (T,), segment names
+    segment_poses.npz   poses (T, 15, 4, 4), soft_poses, rest_joints (15, 3), valid (T,), times (T,), names
     report.json         per-frame residuals, joint mismatches, IoU per camera, warnings, timings
     report.md           the report with PNG plots (plots/)
     overlays/           the tracked model over camera frames
@@ -185,9 +185,10 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
         A = np.stack([result.angles[j] for j in ang_names], axis=1)
         write_angles_csv(out / "angles.csv", A, times, ang_names)
         write_mot(out / "angles.mot", A, times, ang_names)
+    extra = {} if result.soft_poses is None else {"soft_poses": result.soft_poses, "rest_joints": result.rest_joints}
     np.savez_compressed(out / "segment_poses.npz", poses=result.poses, valid=result.valid, times=times,
                         frames=np.asarray(rep["frames"]), segments=np.array(names.SEGMENTS),
-                        model=np.array(result.model_name))
+                        model=np.array(result.model_name), **extra)
     save_config(config, out / "config.yaml")
     overlays: list[Path] = []
     if config.output.overlays and capture is not None and model is not None and pipeline is not None:

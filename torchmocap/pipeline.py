@@ -51,7 +51,7 @@ class HullSequence:
         landmarks: (pixels (T, C, 33, 2), visibility (T, C, 33)) BlazePose landmarks per frame
             and camera, when the silhouettes came from the MediaPipe segmenter; else None.
         rays: :class:`~torchmocap.contours.ContourRays` of the silhouettes' contours (full
-            resolution, only those that graze the hull), with ``icp.silhouette_weight`` > 0;
+            resolution, only those that graze the hull), with ``hull.contour_rays`` > 0;
             else None.
     """
 
@@ -87,6 +87,11 @@ class RunResult:
     valid: np.ndarray
     report: dict[str, Any]
     model_name: str
+    soft_poses: Optional[np.ndarray] = None
+    """(T, S, 4, 4) the soft-joint poses the joint centres are the midpoints of."""
+    rest_joints: Optional[np.ndarray] = None
+    """(J, 3) the model's rest joints as tracking used them (scaled, and refined by ``track.refine``):
+    ``joint_centers`` are the midpoints of ``soft_poses``' two predictions of each."""
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -194,43 +199,46 @@ class Pipeline:
         except TypeError as e:
             raise ConfigError(f"config key 'silhouettes.params': {e}") from None
 
-    def prepare_silhouettes(self, capture, indices: np.ndarray) -> dict[str, Any]:
-        """Set up the silhouette stage for a capture: the plate, the segmenter or nothing."""
+    def prepare_silhouettes(self, capture, indices: np.ndarray):
+        """Set up the silhouette stage for a capture: the plate, the segmenter or nothing
+        (:class:`~torchmocap.silhouettes.SilhouetteStage`)."""
+        from .silhouettes import SilhouetteStage
+
         method = self.silhouette_method(capture)
-        state: dict[str, Any] = {"method": method, "params": self._silhouette_params()}
+        state = SilhouetteStage(method, self._silhouette_params())
         if method == "plate":
-            state["plate"] = capture.background().to(self.device)
+            state.plate = capture.background().to(self.device)
         elif method == "median":
             from .silhouettes import median_background
 
             n = min(len(indices), self.config.silhouettes.median_frames)
             pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))]
-            state["plate"] = median_background(capture.read_frames(pick.tolist())).to(self.device)
+            state.plate = median_background(capture.read_frames(pick.tolist())).to(self.device)
         elif method == "mediapipe":
             from .silhouettes import MediaPipeSegmenter
 
-            state["segmenter"] = MediaPipeSegmenter(threshold=self.config.silhouettes.mediapipe_threshold,
+            state.segmenter = MediaPipeSegmenter(threshold=self.config.silhouettes.mediapipe_threshold,
                                                     model_complexity=self.config.silhouettes.mediapipe_complexity)
         return state
 
-    def silhouettes(self, capture, indices: Sequence[int], state: dict[str, Any],
-                    frames: torch.Tensor | None = None) -> torch.Tensor:
-        """Silhouettes (B, C, H, W) bool of the given frames."""
+    def silhouettes(self, capture, indices: Sequence[int], state, frames: torch.Tensor | None = None) -> torch.Tensor:
+        """Silhouettes (B, C, H, W) bool of the given frames, cut as ``state``
+        (:meth:`prepare_silhouettes`) says; the segmenter's landmarks go to ``state.landmarks``."""
         from .silhouettes import clean_masks, subtract_background
 
-        method = state["method"]
+        method = state.method
         if method == "masks":
             return capture.read_masks(list(indices)).to(self.device)
         if frames is None:
             frames = capture.read_frames(list(indices))
         frames = frames.to(self.device)
         if method in ("plate", "median"):
-            return subtract_background(frames, state["plate"], state["params"])
-        masks = state["segmenter"](frames)
-        lm = state["segmenter"].last_landmarks
+            return subtract_background(frames, state.plate, state.params)
+        masks = state.segmenter(frames)
+        lm = state.segmenter.last_landmarks
         for b, i in enumerate(indices):
-            state.setdefault("landmarks", {})[int(i)] = (lm[0][b], lm[1][b])
-        return clean_masks(masks, state["params"])
+            state.landmarks[int(i)] = (lm[0][b], lm[1][b])
+        return clean_masks(masks, state.params)
 
     # ------------------------------------------------------------------ calibration
     def refine_calibration(self, capture, indices: np.ndarray) -> dict[str, Any] | None:
@@ -243,7 +251,7 @@ class Pipeline:
             RMS in pixels before and after), or None when ``calibration.refine`` is ``none``.
         """
         from .calibration.refine import landmark_correspondences, refine_rotations
-        from .track.init_pose import detect_landmarks_sequence
+        from .landmarks import detect_landmarks_sequence
 
         c = self.config.calibration
         if c.refine == "none":
@@ -289,7 +297,7 @@ class Pipeline:
         return info
 
     # ------------------------------------------------------------------ hull
-    def grid(self, capture, state: dict[str, Any] | None = None, indices: np.ndarray | None = None):
+    def grid(self, capture, state=None, indices: np.ndarray | None = None):
         """The carving volume: ``hull.bounds`` if set, else found by a coarse first pass."""
         from .hull import VoxelGrid
 
@@ -313,12 +321,12 @@ class Pipeline:
         coarse = VoxelGrid.from_bounds(region_lo, region_hi, h.coarse_voxel_size)
         n = min(len(indices), h.coarse_frames)
         pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
-        if state["method"] == "mediapipe":
+        if state.method == "mediapipe":
             from .silhouettes import MediaPipeSegmenter, clean_masks
 
             seg = MediaPipeSegmenter(static_image_mode=True, threshold=self.config.silhouettes.mediapipe_threshold,
                                      model_complexity=self.config.silhouettes.mediapipe_complexity)
-            masks = clean_masks(seg(capture.read_frames(pick).to(self.device)), state["params"])
+            masks = clean_masks(seg(capture.read_frames(pick).to(self.device)), state.params)
         else:
             masks = self.silhouettes(capture, pick, state)
         C = len(rig)
@@ -381,8 +389,8 @@ class Pipeline:
         self.last_grid = grid
         rig = capture.rig
         pts, nrm, lens, stats, small, small_sizes, rays = [], [], [], [], [], None, []
-        ic = self.config.icp
-        if ic.silhouette_weight > 0:
+        n_rays = self.config.hull.contour_rays
+        if n_rays > 0:
             from .contours import contour_rays, rays_near_hull
 
             ray_rig = rig.to(self.device, self.dtype)
@@ -400,10 +408,10 @@ class Pipeline:
                 # boundary-voxel centres lie on average half a voxel inside the carved surface
                 sp = sp._replace(points=sp.points + sp.normals * (self.config.hull.surface_offset * grid.voxel_size))
             st = hull_stats(carved, dtype=self.dtype)
-            if ic.silhouette_weight > 0:
+            if n_rays > 0:
                 # contour rays at the carve's resolution; a ray that misses the hull came from
                 # something only its camera saw (a shadow, a segmentation error)
-                r = contour_rays(masks.to(self.device), ray_rig, max(1, ic.silhouette_rays // len(rig)))
+                r = contour_rays(masks.to(self.device), ray_rig, max(1, n_rays // len(rig)))
                 rays.append(rays_near_hull(r, sp.points, sp.lengths, 2 * grid.voxel_size))
             self._tic("hull", t0)
             warnings += carved.warnings
@@ -429,8 +437,8 @@ class Pipeline:
         for f in np.nonzero(~valid.cpu().numpy())[0]:
             warnings.append(f"frame {int(indices[f])}: empty hull; the frame is marked missing")
         landmarks = None
-        if "landmarks" in state:
-            lm = [state["landmarks"][int(i)] for i in indices]
+        if state.landmarks:
+            lm = [state.landmarks[int(i)] for i in indices]
             landmarks = (torch.stack([a for a, _ in lm]), torch.stack([b for _, b in lm]))
         if rays:
             from .contours import ContourRays
@@ -478,8 +486,6 @@ class Pipeline:
         hull's stature is the highest hull top over the selection frames (a walking subject's
         head dips during the gait cycle), and the scale is clipped to ``body.max_scale``.
         """
-        from .body.model import ArticulatedModel
-
         b = self.config.body
         v = hulls.valid.cpu().numpy()
         if not b.scale_to_stature or not v.any():
@@ -487,43 +493,18 @@ class Pipeline:
         first = np.nonzero(v)[0][: max(b.select_frames, 1)]
         top = float(hulls.top.cpu().numpy()[first].max())
         s = float(np.clip(top / float(model.stature), 1 - b.max_scale, 1 + b.max_scale))
-        frames = model.rest_frames.clone()
-        frames[:, :3, 3] *= s
-        scaled = ArticulatedModel(model.vertices * s, model.faces, model.labels, model.skin_weights,
-                                  model.joints * s, frames, float(model.stature) * s,
-                                  float(model.volume) * s ** 3, sex=model.sex, phenotype=model.phenotype,
-                                  name=model.name)
+        scaled = model.scaled(s)
         info.update(scale=s, scaled_stature=float(scaled.stature))
         return scaled
 
     # ------------------------------------------------------------------ tracking
-    def tracker_options(self):
-        from .track.icp import ICPOptions, TrackerOptions
-
-        c = self.config.icp
-        icp = ICPOptions(w_H=c.w_point, w_G=c.w_joint, ray_weight=c.silhouette_weight,
-                         max_iterations=c.iterations, nn=c.backend, voxel_size=self.config.hull.voxel_size,
-                         max_distance=c.max_distance, symmetric=c.symmetric, damping=c.damping,
-                         max_normal_angle=None if c.max_normal_angle_deg is None else math.radians(c.max_normal_angle_deg))
-        return TrackerOptions(icp=icp, init="hypotheses" if c.init == "hypotheses" else "centroid",
-                              num_hypotheses=c.heading_hypotheses,
-                              first_frame_iterations=c.first_frame_iterations,
-                              first_frame_coarse_iterations=c.first_frame_coarse_iterations,
-                              first_frame_symmetric=c.first_frame_symmetric,
-                              frame_coarse_iterations=c.frame_coarse_iterations,
-                              frame_coarse_distance=c.frame_coarse_distance,
-                              frame_coarse_points=c.frame_coarse_points,
-                              constant_velocity=c.constant_velocity, hard_joints=c.hard_joints,
-                              restart=c.init == "landmarks" and c.landmark_restart,
-                              temporal_weight=c.temporal_weight)
-
     def model_points(self, model):
         """ICP model points (M, 3), normals (M, 3), labels (M,), sampled uniformly by area, and
-        their skinning (:meth:`model_blend`; None unless ``icp.skinning``).
+        their skinning (:meth:`model_blend`; None unless ``track.terms.skinning``).
 
         Only faces whose three vertices have a skin weight of at least ``body.min_skin_weight`` on
         the face's segment are sampled (0, the default, samples the whole surface): near the joints
-        the skin blends between segments, which rigid points (``icp.skinning: false``) cannot
+        the skin blends between segments, which rigid points (``track.terms.skinning: false``) cannot
         follow. A segment keeps at least its most rigid half of faces whatever the threshold.
         """
         from .body.model import sample_surface
@@ -548,10 +529,10 @@ class Pipeline:
                 self.model_blend(lab, pw))
 
     def model_blend(self, lab, pw):
-        """``icp.skinning``: each point's second-heaviest segment and its share of the two
-        heaviest weights, ``(second (M,), w (M,))`` for :func:`~torchmocap.track.icp.solve_pose`'s
+        """``track.terms.skinning``: each point's second-heaviest segment and its share of the two
+        heaviest weights, ``(second (M,), w (M,))`` for :func:`~torchmocap.track.solver.solve_pose`'s
         ``blend`` (w = 0 where the point is rigid), or None when skinning is off."""
-        if not self.config.icp.skinning:
+        if not self.config.track.terms.skinning:
             return None
         pw = pw.to(torch.float64)
         own = pw.gather(1, lab[:, None])[:, 0]
@@ -563,111 +544,78 @@ class Pipeline:
 
     def landmark_inputs(self, model, hulls: HullSequence, rig: CameraRig):
         """Start poses (T, S, 4, 4), observed joints (T, J, 3) and anchor weights (T, J) from the
-        segmenter's landmarks (``icp.init=landmarks``), and the warnings of the triangulation."""
+        segmenter's landmarks (``track.first_frame.init=landmarks``), and the warnings of the triangulation."""
         from .track.init_pose import sequence_from_landmarks
 
-        c = self.config.icp
+        c = self.config.track.landmarks
         if hulls.landmarks is None:
-            raise ConfigError("icp.init=landmarks: the silhouette stage returned no landmarks "
+            raise ConfigError("track.first_frame.init=landmarks: the silhouette stage returned no landmarks "
                               "(it needs silhouettes.method=mediapipe)")
         poses, joints, w, warns = sequence_from_landmarks(
-            hulls.landmarks[0], hulls.landmarks[1], rig, model.joints, smooth_window=c.landmark_smooth,
-            max_error_px=c.landmark_max_error_px)
+            hulls.landmarks[0], hulls.landmarks[1], rig, model.joints, smooth_window=c.smooth,
+            max_error_px=c.max_error_px)
         cast = lambda x: x.to(self.device, self.dtype)  # noqa: E731
         warns = [f"landmarks: {w_}" for w_ in warns]
-        return cast(poses), cast(joints), cast(w * c.landmark_weight), warns
+        return cast(poses), cast(joints), cast(w * c.weight), warns
 
     def hinges(self, model):
-        """The soft hinges of ``icp.knee_hinge_weight``, ``icp.elbow_hinge_weight`` and
-        ``icp.wrist_weight`` (None when all are 0): (proximal, distal) segment pairs, their rest
-        axes, the weights. A knee or elbow hinge ties the proximal segment's medio-lateral rest
-        axis (column Y of its anatomical frame: the flexion axis); a wrist ties two axes of the
-        forearm's frame (X and Y), which holds the whole relative rotation of the hand."""
-        c = self.config.icp
-        si = names.SEGMENT_INDEX
-        spec = [(c.knee_hinge_weight, "thigh", "shank", (1,)), (c.elbow_hinge_weight, "upper_arm", "forearm", (1,)),
-                (c.wrist_weight, "forearm", "hand", (0, 1))]
-        rows = [([si[f"{side}_{p}"], si[f"{side}_{d}"]], k, w) for w, p, d, cols in spec if w > 0
-                for side in ("left", "right") for k in cols]
-        if not rows:
-            return None
-        pairs = torch.tensor([r for r, _, _ in rows], device=self.device)
-        cols = torch.tensor([k for _, k, _ in rows], device=self.device)
-        frames = model.rest_frames.to(self.device, self.dtype)
-        axes = frames[pairs[:, 0], :3, :][torch.arange(len(rows), device=self.device), :, cols]
-        return pairs, axes, torch.tensor([float(w) for _, _, w in rows], dtype=self.dtype, device=self.device)
+        """The soft hinges of ``track.terms`` for this model
+        (:func:`~torchmocap.track.terms.model_hinges`), or None."""
+        from .track.terms import model_hinges
+
+        return model_hinges(model.rest_frames.to(self.device, self.dtype), self.config.track.terms)
 
     def limits(self, model):
-        """The one-sided flexion limits of ``icp.limit_weight`` at the knees and elbows (None when
-        0), for :func:`torchmocap.track.icp.solve_pose`: (proximal, distal) pairs, the proximal
-        segment's anterior rest axis (column X of its anatomical frame) times the joint's flexion
-        sign (``torchmocap.kinematics``), the distal segment's long rest axis (column Z), the
-        bounds ``sin(icp.knee_min_flexion_deg)`` / ``sin(icp.elbow_min_flexion_deg)``, the
-        weights. The dot product of the two axes is the sine of the flexion angle."""
-        from .kinematics import FLEXION_SIGN
+        """The joint limits of ``track.terms.limit_weight`` for this model
+        (:func:`~torchmocap.track.terms.model_limits`), or None."""
+        from .track.terms import model_limits
 
-        c = self.config.icp
-        if c.limit_weight <= 0:
-            return None
-        si = names.SEGMENT_INDEX
-        spec = [("knee", "thigh", "shank", c.knee_min_flexion_deg),
-                ("elbow", "upper_arm", "forearm", c.elbow_min_flexion_deg)]
-        rows = [(si[f"{side}_{p}"], si[f"{side}_{d}"], FLEXION_SIGN[j], math.sin(math.radians(lo)))
-                for j, p, d, lo in spec for side in ("left", "right")]
-        frames = model.rest_frames.to(self.device, self.dtype)
-        pairs = torch.tensor([[p, d] for p, d, _, _ in rows], device=self.device)
-        sign = torch.tensor([sg for _, _, sg, _ in rows], dtype=self.dtype, device=self.device)
-        a = frames[pairs[:, 0], :3, 0] * sign[:, None]
-        b = frames[pairs[:, 1], :3, 2]
-        bounds = torch.tensor([lo for _, _, _, lo in rows], dtype=self.dtype, device=self.device)
-        return pairs, a, b, bounds, torch.full_like(bounds, float(c.limit_weight))
+        return model_limits(model.rest_frames.to(self.device, self.dtype), self.config.track.terms)
 
     def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
-        """Track the model through the hull sequence (:class:`~torchmocap.track.icp.TrackResult`).
+        """Track the model through the hull sequence (:class:`~torchmocap.track.tracker.TrackResult`).
 
-        ``rig`` (the capture's cameras) is needed with ``icp.init=landmarks``; the warnings of the
-        landmark triangulation come first in the result's ``warnings``.
+        ``rig`` (the capture's cameras) is needed with ``track.first_frame.init=landmarks``; the
+        warnings of the landmark triangulation come first in the result's ``warnings``. The joints
+        the last pass tracked with (refined by ``track.refine``) are ``self.tracked_joints``.
         """
-        from .track.icp import Tracker
+        from .track import Tracker, functional_joints
 
         t0 = time.perf_counter()
+        opts = self.config.track
         extra: dict[str, Any] = {}
         warns: list[str] = []
-        if self.config.icp.init == "landmarks":
+        if opts.first_frame.init == "landmarks":
             if rig is None:
-                raise ConfigError("icp.init=landmarks: Pipeline.track needs the capture's rig")
+                raise ConfigError("track.first_frame.init=landmarks: Pipeline.track needs the capture's rig")
             start, obs, aw, warns = self.landmark_inputs(model, hulls, rig)
             extra = {"start_poses": start}
-            if self.config.icp.landmark_weight > 0:
+            if opts.landmarks.weight > 0:
                 extra.update(anchors=obs, anchor_weights=aw)
         pts, nrm, lab, blend = self.model_points(model)
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
-        for j, w in self.config.icp.joint_weights.items():
+        for j, w in opts.terms.joint_weights.items():
             jw[names.JOINT_INDEX[j]] = float(w)
-        from .track.icp import functional_joints
-
         joints = model.joints.to(self.device, self.dtype)
-        opts = self.tracker_options()
         res = None
-        passes = 1 + self.config.icp.refine_joints
+        passes = 1 + opts.refine.passes
         for p in range(passes):
             if res is not None:
                 # re-estimate the joints from the soft segments' relative motion, then track again
-                joints = functional_joints(res.soft_poses, joints, res.valid, self.config.icp.joint_prior)
+                joints = functional_joints(res.soft_poses, joints, res.valid, opts.refine.joint_prior)
             o = opts
             if p < passes - 1:
                 # a refinement pass lets the segments follow the data more freely, so that their
                 # relative motion shows the subject's joints rather than the model's
-                o = replace(opts, icp=replace(opts.icp, w_G=opts.icp.w_G * self.config.icp.refine_joint_scale))
-            kw = extra
-            if p == passes - 1 and hulls.rays is not None:  # computed with icp.silhouette_weight > 0
+                o = replace(opts, terms=replace(opts.terms, w_joint=opts.terms.w_joint * opts.refine.joint_scale))
+            kw = dict(extra)
+            if p == passes - 1 and hulls.rays is not None:
                 # the contour rays in the real pass (in the refinement passes they changed little
                 # and cost as much)
-                kw = {**extra, "rays": hulls.rays}
-            if res is not None and self.config.icp.refine_warm_start:
+                kw["rays"] = hulls.rays
+            if res is not None and opts.refine.warm_start:
                 # every frame starts from the previous pass's pose: no alignment, no coarse stage
-                kw = {**kw, "start_poses": res.soft_poses}
-                o = replace(o, warm_start=True)
+                kw.update(start_poses=res.soft_poses, warm_start=True)
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
                               hinges=self.hinges(model), limits=self.limits(model), blend=blend)
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **kw)
@@ -685,43 +633,30 @@ class Pipeline:
 
     def posed_mesh(self, model, poses: torch.Tensor) -> torch.Tensor:
         """The model's mesh vertices (..., V, 3) at segment poses (..., S, 4, 4) as the tracker
-        moves its points: skinned with ``icp.skinning``, each vertex rigid with its segment
+        moves its points: skinned with ``track.terms.skinning``, each vertex rigid with its segment
         without."""
-        return model.pose_lbs(poses) if self.config.icp.skinning else model.pose_rigid(poses)
+        return model.pose_lbs(poses) if self.config.track.terms.skinning else model.pose_rigid(poses)
 
     def silhouette_iou(self, model, poses: torch.Tensor, hulls: HullSequence, rig: CameraRig,
                        valid: np.ndarray) -> np.ndarray:
         """IoU (T, C) between the posed model's silhouette and the observed (down-sampled) mask."""
-        from .render import camera_silhouette
-        from .silhouettes import mask_iou
+        from .render import silhouette_iou
 
         if hulls.masks_small is None:
             return np.full((len(valid), len(rig)), np.nan)
         small = rig.with_sizes(hulls.small_sizes).to("cpu", torch.float32)
-        T, C = hulls.masks_small.shape[:2]
-        out = np.full((T, C), np.nan)
         verts = self.posed_mesh(model, poses.to(self.device, self.dtype)).cpu().float()
-        faces = model.faces.cpu()
-        for c in range(C):
-            cam = small.select([c])
-            w, h = int(cam.sizes[0, 0]), int(cam.sizes[0, 1])
-            for f in range(T):
-                if not valid[f]:
-                    continue
-                m = camera_silhouette(verts[f], faces, cam)
-                obs = hulls.masks_small[f, c, :h, :w]
-                out[f, c] = float(mask_iou(m[None], obs[None])[0])
-        return out
+        return silhouette_iou(verts, model.faces.cpu(), hulls.masks_small, small, valid)
 
     def joint_reprojection(self, joints: np.ndarray, hulls: HullSequence, capture) -> dict[str, Any]:
         """report.json entries comparing the tracked joints, projected, with the segmenter's 2D
-        landmarks (:func:`~torchmocap.track.init_pose.joint_reprojection`); empty without landmarks.
+        landmarks (:func:`~torchmocap.landmarks.joint_reprojection`); empty without landmarks.
 
         ``joint_reprojection_px``: camera -> per-frame mean over the landmark joints (pixels);
         ``joint_reprojection_px_mean``: camera -> mean over frames; ``joint_reprojection_px_per_joint``:
         joint -> mean over frames and cameras.
         """
-        from .track.init_pose import LANDMARK_JOINTS, joint_reprojection
+        from .landmarks import LANDMARK_JOINTS, joint_reprojection
 
         if hulls.landmarks is None:
             return {}
@@ -815,7 +750,8 @@ class Pipeline:
             "device": str(self.device),
         }
         result = RunResult(out_path, times, jc, res.poses.detach().cpu().double().numpy(), angles, valid, report,
-                           model.name)
+                           model.name, res.soft_poses.detach().cpu().double().numpy(),
+                           self.tracked_joints.detach().cpu().double().numpy())
         if out_path is not None:
             write_run_folder(out_path, result, self.config, capture=capture, model=model, truth=truth,
                              pipeline=self)

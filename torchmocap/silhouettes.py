@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Hashable, Iterable, Sequence
-from dataclasses import dataclass, fields, replace
-from typing import Any
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Optional
 
 import kornia
 import numpy as np
@@ -46,6 +46,7 @@ __all__ = [
     "MediaPipeSegmenter",
     "MissingExtraError",
     "SilhouetteParams",
+    "SilhouetteStage",
     "clean_masks",
     "connected_components",
     "disk_kernel",
@@ -180,6 +181,25 @@ class SilhouetteParams:
         if self.backend not in _BACKENDS:
             raise ConfigError(f"SilhouetteParams.backend: expected one of {_BACKENDS}, got {self.backend!r}")
 
+
+@dataclass
+class SilhouetteStage:
+    """How one capture's silhouettes are cut (:meth:`torchmocap.pipeline.Pipeline.prepare_silhouettes`).
+
+    Attributes:
+        method: ``masks``, ``plate``, ``median`` or ``mediapipe``.
+        params: the clean-up and threshold parameters.
+        plate: (C, H, W, 3) the background plate (``plate``, ``median``), else None.
+        segmenter: the :class:`MediaPipeSegmenter` (``mediapipe``), else None.
+        landmarks: capture frame -> (pixels (C, 33, 2), visibility (C, 33)), the segmenter's body
+            landmarks of the frames cut so far (``mediapipe``; empty otherwise).
+    """
+
+    method: str
+    params: SilhouetteParams
+    plate: Optional[torch.Tensor] = None
+    segmenter: Any = None
+    landmarks: dict = field(default_factory=dict)
 
 def _params(params: SilhouetteParams | None, overrides: dict) -> SilhouetteParams:
     params = SilhouetteParams() if params is None else params

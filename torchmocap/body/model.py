@@ -384,6 +384,15 @@ class ArticulatedModel(nn.Module):
         return (f"name={self.name!r}, sex={self.sex!r}, V={self.vertices.shape[0]}, "
                 f"stature={float(self.stature):.3f} m, volume={float(self.volume):.4f} m^3")
 
+    def scaled(self, s: float) -> "ArticulatedModel":
+        """The model scaled uniformly by ``s`` about the floor origin (vertices, joints, the frames'
+        origins, stature; volume by ``s**3``); the frames' axes, skin weights and names are kept."""
+        frames = self.rest_frames.clone()
+        frames[:, :3, 3] *= s
+        return ArticulatedModel(self.vertices * s, self.faces, self.labels, self.skin_weights, self.joints * s, frames,
+                                float(self.stature) * s, float(self.volume) * s ** 3, sex=self.sex,
+                                phenotype=self.phenotype, name=self.name)
+
     def sample_points(
         self, n: int, seed: int = 0
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

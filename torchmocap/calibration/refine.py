@@ -177,7 +177,7 @@ def landmark_correspondences(pixels: torch.Tensor, visibility: torch.Tensor, rig
                              landmarks: tuple[int, ...] = CALIBRATION_LANDMARKS):
     """Per-camera observations of BlazePose landmarks over frames, with left/right settled.
 
-    Each frame goes through :func:`~torchmocap.track.init_pose.triangulate_landmarks`, which finds the
+    Each frame goes through :func:`~torchmocap.landmarks.triangulate_landmarks`, which finds the
     views whose left/right labels are exchanged; they are put back, so that landmark ``k`` of
     frame ``t`` is one 3D point in every view (all 33 landmarks vote for the labelling); only
     ``landmarks`` are returned. Frames where fewer than two cameras found the person are
@@ -194,7 +194,7 @@ def landmark_correspondences(pixels: torch.Tensor, visibility: torch.Tensor, rig
         pixels (C, T*L, 2) and weights (C, T*L) (the visibility, or 0), float64 on the CPU,
         and the list of frames used.
     """
-    from ..track.init_pose import _SWAP, triangulate_landmarks
+    from ..landmarks import _SWAP, triangulate_landmarks
 
     T, C = pixels.shape[:2]
     check_shape(pixels, ["T", str(len(rig)), "33", "2"], "pixels")

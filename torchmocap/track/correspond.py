@@ -41,7 +41,8 @@ from typing import NamedTuple, Protocol
 import numpy as np
 import torch
 
-from torchmocap.errors import ConfigError, ShapeError, check_shape
+from ..contours import ContourRays
+from ..errors import ConfigError, ShapeError, check_shape
 
 __all__ = [
     "NearestNeighbor",
@@ -53,6 +54,11 @@ __all__ = [
     "Correspondences",
     "find_correspondences",
     "valid_mask",
+    "NNCache",
+    "locality_order",
+    "RayGroup",
+    "ray_groups",
+    "ray_correspondences",
 ]
 
 
@@ -491,3 +497,180 @@ def find_correspondences(
         src, ok, tgt, dist = torch.cat(srcs, 1), torch.cat(oks, 1), torch.cat(tgts, 1), torch.cat(dists, 1)
     tgt = tgt.masked_fill(~ok[..., None], 0.0)
     return Correspondences(src, tgt, ok.to(model.dtype), dist)
+
+
+# --------------------------------------------------------------------------------------------
+# Neighbours kept between iterations, and the silhouette contour rays
+# --------------------------------------------------------------------------------------------
+
+
+def locality_order(points: torch.Tensor, labels: torch.Tensor, cell: float = 0.03) -> torch.Tensor:
+    """A permutation (M,) sorting points by segment, then by a 3 cm grid cell (x, y, z)."""
+    if points.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=points.device)
+    c = torch.floor((points - points.min(0).values) / cell).long()
+    g = int(c.max()) + 1
+    key = ((labels * g + c[:, 0]) * g + c[:, 1]) * g + c[:, 2]
+    return torch.argsort(key, stable=True)
+
+
+class NNCache:
+    """Model->hull neighbours kept between ICP iterations (exact; see ``track.solve.cache_nn``).
+
+    After a three-nearest query at position ``y0`` (neighbours ``n1``, ``n2``, third distance
+    ``d3``), every hull point but ``n1`` and ``n2`` is at least ``d3 - m`` from a point now at
+    ``y`` with ``|y - y0| = m``. So ``n1`` stays the nearest while ``|y - n1| < |y - n2|`` and
+    ``|y - n1| < d3 - m``, and ``n2`` has become the nearest while ``|y - n2| < |y - n1|`` and
+    ``|y - n2| < d3 - m`` (both less a rounding margin). Only the other points are queried again.
+    """
+
+    def __init__(self) -> None:
+        self.pos: torch.Tensor | None = None  # (B, M, 3) positions of the last queries
+        self.nb: torch.Tensor | None = None  # (B, 2, M) the two nearest hull points there (-1: none)
+        self.third: torch.Tensor | None = None  # (B, M) d3 there (inf: no third point; nan: no neighbour)
+        self.queries = 0  # points queried, for benchmarks
+
+    def lookup(self, nn, q: torch.Tensor, hull: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, M, _ = q.shape
+        N = hull.shape[1]
+        h = hull.to(q.dtype).reshape(-1, 3)
+        if self.pos is None:
+            self.ones3 = torch.ones(3, dtype=q.dtype, device=q.device)
+
+        def norm(v):  # row norms of (..., 3); a product is faster than a reduction over 3
+            return ((v * v) @ self.ones3).sqrt()
+
+        if self.pos is None:
+            self.pos = q.clone()
+            self.nb = torch.full((B, 2, M), -1, dtype=torch.long, device=q.device)
+            self.third = torch.full((B, M), math.nan, dtype=q.dtype, device=q.device)
+            self.base = (torch.arange(B, device=q.device) * N)[:, None, None]
+            dist = torch.full((B, M), math.inf, dtype=q.dtype, device=q.device)
+            need = torch.ones(B, M, dtype=torch.bool, device=q.device)
+        else:
+            near = h.index_select(0, (self.nb.clamp(min=0) + self.base).reshape(-1)).reshape(B, 2, M, 3)
+            d12 = norm(near - q[:, None])  # (B, 2, M)
+            if self.missing:
+                d12 = torch.where(self.nb >= 0, d12, math.inf)
+            a, b = d12[:, 0], d12[:, 1]
+            lo, hi = torch.minimum(a, b), torch.maximum(a, b)  # nan propagates (and then compares false)
+            # rounding of the distances
+            tol = 16 * torch.finfo(q.dtype).eps * ((float(q.abs().amax()) if q.numel() else 0.0) + 1)
+            bound = self.third - norm(q - self.pos) - tol
+            # the nearer of n1, n2 is the nearest hull point (n2: the pair swaps)
+            ok = (hi - lo > tol) & (lo < bound)  # nan / inf compare false
+            swap = ok & (b < a)
+            if bool(swap.any()):
+                self.nb = torch.where(swap[:, None], self.nb.flip(1), self.nb)
+            dist = lo
+            need = ~ok
+        flat = need.reshape(-1).nonzero()[:, 0]  # (K,) row-major: grouped by sample
+        K = flat.shape[0]
+        if K == 0:
+            return dist, self.nb[:, 0]
+        self.queries += K
+        qf = q.reshape(-1, 3).index_select(0, flat)
+        if hasattr(nn, "queryk_packed"):
+            d3, i3 = nn.queryk_packed(qf, need.sum(1), 3)  # (K, 3)
+        else:  # padded: the points to re-query compacted to the front of each row (stable order)
+            counts = need.sum(1)
+            m = int(counts.max())
+            sel = torch.argsort((~need).to(torch.int8), dim=1, stable=True)[:, :m]
+            d3, i3 = nn.queryk(_gather_rows(q, sel), counts, 3)
+            real = torch.arange(m, device=q.device)[None] < counts[:, None]
+            d3, i3 = d3[real], i3[real]  # (K, 3), row-major like ``flat``
+        found = i3[:, 0] >= 0
+        bm = torch.div(flat, M, rounding_mode="floor")
+        self.pos.view(-1, 3).index_copy_(0, flat, qf)
+        nb = self.nb.view(B, 2 * M)  # n1 of the sample's points, then n2
+        nb.index_put_((bm, flat - bm * M), i3[:, 0])
+        nb.index_put_((bm, flat - bm * M + M), i3[:, 1])
+        self.missing = bool((self.nb < 0).any())
+        self.third.view(-1).index_copy_(0, flat, torch.where(found, d3[:, 2].to(q.dtype), math.nan))
+        near = h.index_select(0, i3[:, 0].clamp(min=0) + bm * N)
+        dist = dist.contiguous()
+        dist.view(-1).index_copy_(0, flat, torch.where(found, norm(near - qf), math.inf))
+        return dist, self.nb[:, 0]
+
+
+class RayGroup(NamedTuple):
+    """One camera's rays of a batch, gathered once for every correspondence search of a solve
+    (:func:`ray_groups`): ``slots`` (r,) their indices in the batch's R, ``origin`` (B, 3),
+    ``dirs`` (B, r, 3) and ``dirs32`` / ``outward32`` (B, r, 3) float32."""
+
+    slots: torch.Tensor
+    origin: torch.Tensor
+    dirs: torch.Tensor
+    dirs32: torch.Tensor
+    outward32: torch.Tensor
+
+
+def ray_groups(rays: ContourRays, dtype: torch.dtype) -> list[RayGroup]:
+    """The rays of a batch grouped by camera (one host sync), in ``dtype`` and float32."""
+    out = []
+    for c in torch.unique(rays.camera[rays.valid]).tolist():
+        sel = (rays.camera == c).any(0).nonzero().flatten()
+        d = rays.dirs[:, sel]
+        out.append(RayGroup(sel, rays.origins[:, sel[0]].to(dtype), d.to(dtype), d.to(torch.float32),
+                            rays.outward[:, sel].to(torch.float32)))
+    return out
+
+
+def ray_correspondences(points: torch.Tensor, normals: torch.Tensor, rays: ContourRays,
+                        max_distance: float = float("inf"), min_cos: float = 0.5,
+                        rim_cos: float = 0.5, groups: list[RayGroup] | None = None) -> Correspondences:
+    """Pair every contour ray with the posed model point that grazes it.
+
+    For each ray, among the model points that lie in front of its camera, whose normal is within
+    ``acos(min_cos)`` of the ray's outward direction and that are rim candidates of that camera
+    (``|n · v| < rim_cos`` for the unit view direction v: seen nearly edge-on), the point
+    nearest to the ray line (perpendicular distance) is chosen; the target is the foot of that
+    perpendicular on the ray. The search is brute force over the candidates, in float32 in
+    coordinates centred on the camera (about 1 µm at 4 m).
+
+    Args:
+        points: (B, M, 3) posed model points.
+        normals: (B, M, 3) their unit normals.
+        rays: :class:`ContourRays` with batch B (one frame's rays expanded over a batch).
+        max_distance: pairs farther than this (metres) get weight 0.
+        min_cos: the outward normal test above.
+        rim_cos: the edge-on test above.
+        groups: :func:`ray_groups` of ``rays`` in the points' dtype, when several searches share
+            them (every iteration of a solve); default computed here.
+
+    Returns:
+        :class:`~torchmocap.track.correspond.Correspondences` with P = R pairs (weight 0 on
+        padding, rejected and unmatched rays; ``dist`` inf where unmatched).
+    """
+    B, M = points.shape[:2]
+    R = rays.dirs.shape[1]
+    dev = points.device
+    dt = points.dtype
+    f32 = torch.float32
+    src = torch.zeros(B, R, dtype=torch.long, device=dev)
+    tgt = torch.zeros(B, R, 3, dtype=dt, device=dev)
+    dist = torch.full((B, R), float("inf"), dtype=dt, device=dev)
+    inf = torch.tensor(float("inf"), dtype=f32, device=dev)
+    n32 = normals.to(f32)
+    for sel, o, d64, d, w in (ray_groups(rays, dt) if groups is None else groups):
+        q = (points - o[:, None, :]).to(f32)  # (B, M, 3), centred on the camera (one per group)
+        qq = (q * q).sum(-1)
+        rim = (q * n32).sum(-1).abs() < rim_cos * qq.sqrt()  # (B, M) seen edge-on
+        cand = rim.any(0).nonzero().flatten()
+        if cand.numel() == 0:
+            continue
+        qc, nc, rc = q[:, cand], n32[:, cand], rim[:, cand]
+        along = d @ qc.transpose(1, 2)  # (B, r, m)
+        d2 = qq[:, cand][:, None, :] - along * along
+        ok = (w @ nc.transpose(1, 2) > min_cos) & (along > 0) & rc[:, None, :]
+        best, k = torch.where(ok, d2, inf).min(-1)  # (B, r)
+        # the chosen pairs again in the points' dtype (float32's |q|^2 - along^2 loses ~1 mm)
+        i = cand[k]
+        v = torch.gather(points, 1, i[..., None].expand(-1, -1, 3)) - o[:, None, :]
+        a = (v * d64).sum(-1, keepdim=True)
+        src[:, sel] = i
+        tgt[:, sel] = o[:, None, :] + d64 * a
+        dist[:, sel] = torch.where(torch.isfinite(best), (v - d64 * a).norm(dim=-1),
+                                   torch.full_like(a[..., 0], float("inf")))
+    weight = (rays.valid.to(dev) & torch.isfinite(dist) & (dist <= max_distance)).to(dt)
+    return Correspondences(src, tgt, weight, dist)

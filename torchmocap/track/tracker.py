@@ -1,0 +1,372 @@
+"""Tracking a body model through a hull sequence: first-frame start, per-frame solves, results.
+
+:class:`Tracker` is a thin loop over :func:`~torchmocap.track.solver.solve_pose`. The first frame
+starts from a rough alignment: the heading from the hull's centre-of-volume trajectory, or, when
+the subject does not travel, a batch of yaw hypotheses solved at once (or from given start poses,
+e.g. 2D landmarks); a coarse stage with nearly hard joints widens the basin. Every later frame
+starts from a constant-velocity prediction of the two before it, through an optional coarse
+stage of its own. The soft poses are then made a consistent chain
+(:func:`~torchmocap.track.chain.consistent_chain`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import NamedTuple
+
+import roma
+import torch
+
+from ..errors import ShapeError, check_shape
+from ..names import NUM_SEGMENTS
+from .chain import consistent_chain
+from .correspond import valid_mask
+from .geometry import joint_predictions
+from .options import TrackOptions
+from .solver import PoseSolution, build_nn, check_model, solve_pose
+
+__all__ = ["Tracker", "TrackResult", "centroid_alignment", "yaw_hypotheses", "heading_from_trajectory"]
+
+
+def centroid_alignment(
+    model_center: torch.Tensor, target_center: torch.Tensor, yaw: torch.Tensor, num_segments: int = NUM_SEGMENTS
+) -> torch.Tensor:
+    """Whole-body poses: turn the rest model by ``yaw`` about the vertical through its centre,
+    then move that centre onto ``target_center``.
+
+    Args:
+        model_center: (3,) rest model centre (e.g. the mean of its points).
+        target_center: (B, 3) centres to align to (e.g. the hull's centre of volume).
+        yaw: (B,) rotation about +Z, radians.
+        num_segments: S.
+
+    Returns:
+        (B, S, 4, 4) poses, equal for every segment.
+    """
+    check_shape(target_center, ["B", "3"], "target_center")
+    dt = target_center.dtype
+    yaw = yaw.to(dt)
+    rv = torch.stack([torch.zeros_like(yaw), torch.zeros_like(yaw), yaw], -1)
+    Rz = roma.rotvec_to_rotmat(rv)
+    c = model_center.to(target_center)
+    T = torch.zeros(yaw.shape[0], 4, 4, dtype=dt, device=target_center.device)
+    T[:, :3, :3] = Rz
+    T[:, :3, 3] = target_center - Rz @ c
+    T[:, 3, 3] = 1
+    return T[:, None].expand(-1, num_segments, 4, 4).clone()
+
+
+def yaw_hypotheses(num: int, like: torch.Tensor) -> torch.Tensor:
+    """``num`` yaw angles evenly spread over a full turn, (num,) radians (dtype/device of ``like``)."""
+    return torch.arange(num, dtype=like.dtype, device=like.device) * (2 * math.pi / num)
+
+
+def heading_from_trajectory(centers: torch.Tensor, valid: torch.Tensor, min_travel: float = 0.1) -> float | None:
+    """Heading (radians about +Z, from +X) of the horizontal motion of a centre trajectory.
+
+    Args:
+        centers: (T, 3) centre of the hull per frame.
+        valid: (T,) bool, frames whose centre is meaningful.
+        min_travel: horizontal distance (metres) below which no heading is returned.
+
+    Returns:
+        The heading of (last valid centre - first valid centre), or None when the subject moved
+        less than ``min_travel``.
+    """
+    idx = torch.nonzero(valid).flatten()
+    if idx.numel() < 2:
+        return None
+    d = centers[idx[-1], :2] - centers[idx[0], :2]
+    if float(d.norm()) < min_travel:
+        return None
+    return float(torch.atan2(d[1], d[0]))
+
+
+class TrackResult(NamedTuple):
+    """Output of :meth:`Tracker.track` for T frames.
+
+    Attributes:
+        poses: (T, S, 4, 4) segment poses (chain-consistent when post-processing is on).
+        soft_poses: (T, S, 4, 4) the soft-joint ICP solutions.
+        joint_centers: (T, J, 3) midpoints of the two segments' joint predictions.
+        joint_mismatch: (T, J) distance between those two predictions (metres).
+        rms: (T,) residual RMS of the fit (metres; ``inf`` for a frame not fitted).
+        valid: (T,) bool, the frame was fitted.
+        iterations: (T,) long ICP iterations.
+        warnings: one line per flagged frame.
+    """
+
+    poses: torch.Tensor
+    soft_poses: torch.Tensor
+    joint_centers: torch.Tensor
+    joint_mismatch: torch.Tensor
+    rms: torch.Tensor
+    valid: torch.Tensor
+    iterations: torch.Tensor
+    warnings: list[str]
+
+
+def _thin_hull(hull, lengths, normals, keep: int):
+    """Every k-th real point of a one-frame hull (1, N, 3) (and its normals), so that at most
+    ``keep`` remain (``keep`` <= 0: unchanged), and the ratio of real points to kept ones."""
+    n = hull.shape[1] if lengths is None else int(lengths[0])
+    if keep <= 0 or n <= keep:
+        return hull, lengths, normals, 1.0
+    idx = torch.arange(0, n, math.ceil(n / keep), device=hull.device)
+    out_len = torch.full((1,), idx.numel(), dtype=torch.long if lengths is None else lengths.dtype, device=hull.device)
+    return hull[:, idx], out_len, None if normals is None else normals[:, idx], n / idx.numel()
+
+
+def _best_of(sol: PoseSolution) -> PoseSolution:
+    """The sample of lowest cost among the non-diverged ones (all diverged: the lowest cost)."""
+    if sol.cost.shape[0] == 1:
+        return sol
+    score = torch.where(sol.diverged, torch.full_like(sol.cost, math.inf), sol.cost)
+    if not bool(torch.isfinite(score).any()):
+        score = sol.cost
+    k = int(torch.argmin(score))
+    return PoseSolution(*(x[k:k + 1] for x in sol))
+
+
+class Tracker:
+    """Track a body model through a sequence of hulls (thin loop over :func:`solve_pose`).
+
+    Args:
+        points: (M, 3) rest model points.
+        labels: (M,) long segment of each point.
+        joints: (J, 3) rest joints.
+        normals: (M, 3) rest model normals, optional.
+        joint_weights: (J,) per-joint weights of G, optional.
+        options: :class:`~torchmocap.track.options.TrackOptions` (``solve``, ``terms``,
+            ``first_frame`` and ``frames`` are used here); default the run's defaults.
+        hinges: soft hinges for every solve (``hinges`` of :func:`solve_pose`), optional.
+        limits: joint limits for every solve (``limits`` of :func:`solve_pose`), optional.
+        blend: skinned points for every solve (``blend`` of :func:`solve_pose`), optional.
+        model_forward: the model's facing direction in its rest pose (world frame).
+    """
+
+    def __init__(
+        self,
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        joints: torch.Tensor,
+        normals: torch.Tensor | None = None,
+        joint_weights: torch.Tensor | None = None,
+        options: TrackOptions | None = None,
+        hinges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        limits: tuple[torch.Tensor, ...] | None = None,
+        blend: tuple[torch.Tensor, torch.Tensor] | None = None,
+        model_forward: tuple[float, float, float] = (1.0, 0.0, 0.0),
+    ) -> None:
+        self.options = options or TrackOptions()
+        self.hinges = hinges
+        self.limits = limits
+        self.blend = blend
+        self.model_forward = model_forward
+        check_model(points, labels, joints, normals, NUM_SEGMENTS)
+        self.points, self.labels, self.joints = points, labels, joints
+        self.normals, self.joint_weights = normals, joint_weights
+
+    def _solve(self, hull, lengths, normals, init, iterations, symmetric=None, anchors=None,
+               prior_poses=None, prior_weight=0.0, nn=None, rays=None, terms=None, hull_pair_weight=1.0,
+               **changes):
+        """One :func:`solve_pose` with the tracker's model (and hinges), ``iterations`` and the
+        solve options ``changes``; a one-frame hull (and its lengths, normals, anchors) is shared by
+        the K starts of ``init``; ``nn``: a backend already built on it (:meth:`_hull_nn`), optional;
+        ``terms``: other term options (default the tracker's)."""
+        opt = replace(self.options.solve, iterations=iterations, **changes)
+        if symmetric is not None:
+            opt = replace(opt, symmetric=symmetric)
+        K = init.shape[0]
+        y, w = (None, None) if anchors is None else (anchors[0].expand(K, -1, -1), anchors[1].expand(K, -1))
+        if rays is not None:
+            rays = rays.expand(K)
+        return solve_pose(
+            self.points, self.labels, self.joints, hull.expand(K, -1, -1),
+            None if lengths is None else lengths.expand(K), init,
+            model_normals=self.normals, hull_normals=None if normals is None else normals.expand(K, -1, -1),
+            joint_weights=self.joint_weights, options=opt, terms=terms or self.options.terms,
+            anchors=y, anchor_weights=w, prior_poses=prior_poses, prior_weight=prior_weight,
+            hinges=self.hinges, limits=self.limits, nn=nn, rays=rays, blend=self.blend,
+            hull_pair_weight=hull_pair_weight,
+        )
+
+    def _hull_nn(self, hull, lengths, K: int):
+        """The nearest-neighbour backend :func:`solve_pose` would build on a one-frame hull shared
+        by K starts, built once for several solves of the frame."""
+        return build_nn(self.options.solve, hull.expand(K, -1, -1), None if lengths is None else lengths.expand(K))
+
+    def _coarse(self, hull, lengths, normals, init, iterations, distance, anchors=None, **changes):
+        """The coarse stage from ``init``: joints at least ``first_frame.coarse_joint_weight``
+        (nearly rigid), both matching directions, a ``distance`` gate and no normal test (a wide
+        basin); returns its poses, the start of the regular soft-joint solve."""
+        t = self.options.terms
+        terms = replace(t, w_joint=max(t.joint_weight, self.options.first_frame.coarse_joint_weight), hard_joints=False)
+        return self._solve(hull, lengths, normals, init, iterations, True, anchors=anchors, terms=terms,
+                           max_distance=distance, max_normal_angle_deg=None, **changes).poses
+
+    def _first_start(self, f, centers, usable, start_poses, warnings):
+        """(K, S, 4, 4) the first frame's starts: the given start pose, the heading from the
+        centre trajectory, or ``heading_hypotheses`` yaws."""
+        ff = self.options.first_frame
+        if start_poses is not None:
+            return start_poses[f][None]
+        dt, dev = self.points.dtype, centers.device
+        fwd = torch.as_tensor(self.model_forward, dtype=dt)
+        model_heading = math.atan2(float(fwd[1]), float(fwd[0]))
+        heading = None
+        if ff.init != "hypotheses":
+            heading = heading_from_trajectory(centers, usable, ff.min_travel)
+            if heading is None:
+                warnings.append(f"frame {f}: centre moved < {ff.min_travel} m, heading from {ff.heading_hypotheses} hypotheses")
+        if heading is not None:
+            yaws = torch.tensor([heading - model_heading], dtype=dt, device=dev)
+        else:
+            yaws = yaw_hypotheses(ff.heading_hypotheses, centers)
+        return centroid_alignment(self.points.mean(0).to(dev), centers[f].expand(yaws.shape[0], 3), yaws)
+
+    def _first_frame(self, H1, L, Hn, init, A, rf) -> PoseSolution:
+        """The first frame's solve from its starts ``init`` (K, S, 4, 4)."""
+        ff, solve = self.options.first_frame, self.options.solve
+        if ff.coarse_iterations > 0:
+            # coarse stage from the rough alignment: nearly rigid joints, both matching
+            # directions, a wide distance gate and no normal test (a wide basin); the
+            # regular soft-joint solve then starts from it
+            gate = max(solve.max_distance if math.isfinite(solve.max_distance) else 0.0, 0.3)
+            init = self._coarse(H1, L, Hn, init, ff.coarse_iterations, gate, anchors=A)
+        return self._solve(H1, L, Hn, init, ff.iterations, solve.symmetric or ff.symmetric, anchors=A, rays=rf)
+
+    def _next_frame(self, H1, L, Hn, prev, prev2, start, A, rf) -> PoseSolution:
+        """A later frame's solve: from the previous pose (or its constant-velocity prediction), and
+        also from ``start`` (S, 4, 4) when restarting, through the optional per-frame coarse stage."""
+        fr, o = self.options.frames, self.options
+        init = prev[None]
+        if fr.constant_velocity and prev2 is not None:
+            init = (prev @ torch.linalg.inv(prev2) @ prev)[None]
+        if start is not None:
+            init = torch.cat([init, start[None]])
+        K = init.shape[0]
+        tw = o.terms.temporal_weight
+        prior = {} if tw <= 0 else {"prior_poses": init[:1].expand(K, -1, -1, -1), "prior_weight": tw}
+        nn = None
+        if fr.coarse_iterations > 0:
+            Hc, Lc, Hnc, stride = _thin_hull(H1, L, Hn, fr.coarse_points)
+            if Hc is H1:  # the coarse and the regular solve search the same hull
+                nn = self._hull_nn(H1, L, K)
+            init = self._coarse(Hc, Lc, Hnc, init, fr.coarse_iterations, fr.coarse_distance,
+                                anchors=A, hull_pair_weight=stride, nn=nn)
+        return self._solve(H1, L, Hn, init, o.solve.iterations, anchors=A, nn=nn, rays=rf, **prior)
+
+    def track(
+        self,
+        hull: torch.Tensor,
+        lengths: torch.Tensor | None = None,
+        hull_normals: torch.Tensor | None = None,
+        centers: torch.Tensor | None = None,
+        start_poses: torch.Tensor | None = None,
+        anchors: torch.Tensor | None = None,
+        anchor_weights: torch.Tensor | None = None,
+        rays=None,
+        warm_start: bool = False,
+    ) -> TrackResult:
+        """Fit every frame of a sequence.
+
+        Args:
+            hull: (T, N, 3) padded hull points per frame.
+            lengths: (T,) real points per frame; None means all N.
+            hull_normals: (T, N, 3) hull normals, optional.
+            centers: (T, 3) centre of volume per frame (the hull stage's); default the mean of
+                the hull points.
+            start_poses: (T, S, 4, 4) a start pose per frame from another source (e.g.
+                :func:`torchmocap.track.init_pose.start_poses` from 2D landmarks), optional. The
+                first frame starts from it instead of the centroid alignment; with
+                ``landmarks.restart`` every frame also tries it.
+            anchors: (T, J, 3) observed joint positions per frame, optional (the anchor term
+                of :func:`solve_pose`).
+            anchor_weights: (T, J) their weights (0: not observed); required with ``anchors``.
+            rays: :class:`torchmocap.contours.ContourRays` of the T frames' silhouette
+                contours, optional: a frame's regular solve (not the coarse stages) also pairs
+                its rays with the model points that graze them (``rays`` of
+                :func:`solve_pose`; needs ``normals``).
+            warm_start: with ``start_poses``: start every frame from its own start pose and run
+                only the regular solve (no first-frame alignment, no coarse stage, no prediction
+                from the previous frames). For a second pass over a sequence that an earlier
+                pass has already tracked, where those poses are closer than any prediction.
+
+        Returns:
+            :class:`TrackResult`.
+        """
+        check_shape(hull, ["T", "N", "3"], "hull")
+        o = self.options
+        T = hull.shape[0]
+        dev = hull.device
+        dt = self.points.dtype
+        S = NUM_SEGMENTS
+        mask = valid_mask(hull, lengths)
+        counts = mask.sum(1)
+        centers, start_poses, usable = self._check_inputs(hull, mask, counts, centers, start_poses, anchors,
+                                                          anchor_weights)
+        rest = torch.eye(4, dtype=dt, device=dev).expand(S, 4, 4)
+        soft = torch.empty(T, S, 4, 4, dtype=dt, device=dev)
+        rms = torch.full((T,), math.inf, dtype=dt, device=dev)
+        valid = torch.zeros(T, dtype=torch.bool, device=dev)
+        iters = torch.zeros(T, dtype=torch.long, device=dev)
+        warnings: list[str] = []
+        restart = o.landmarks.restart and start_poses is not None
+        prev = prev2 = None
+        for f in range(T):
+            L = None if lengths is None else lengths[f:f + 1]
+            Hn = None if hull_normals is None else hull_normals[f:f + 1]
+            if not bool(usable[f]):
+                warnings.append(
+                    f"frame {f}: {int(counts[f])} usable hull points (need {o.frames.min_points}); "
+                    + ("previous pose kept" if prev is not None else "rest pose kept")
+                )
+                soft[f] = prev if prev is not None else rest
+                continue
+            A = None if anchors is None else (anchors[f:f + 1].to(dev), anchor_weights[f:f + 1].to(dev))
+            H1 = hull[f:f + 1]
+            rf = None if rays is None else rays.frame(f)
+            if warm_start and start_poses is not None:
+                sol = self._solve(H1, L, Hn, start_poses[f][None], o.solve.iterations, anchors=A, rays=rf)
+            elif prev is None:
+                init = self._first_start(f, centers, usable, start_poses, warnings)
+                sol = self._first_frame(H1, L, Hn, init, A, rf)
+            else:
+                sol = self._next_frame(H1, L, Hn, prev, prev2, start_poses[f] if restart else None, A, rf)
+            sol = _best_of(sol)
+            if bool(sol.diverged[0]) or not bool(torch.isfinite(sol.poses).all()):
+                warnings.append(f"frame {f}: the fit diverged; previous pose kept")
+                soft[f] = prev if prev is not None else sol.poses[0]
+                prev2 = None
+                continue
+            soft[f] = sol.poses[0]
+            rms[f] = sol.rms[0]
+            iters[f] = sol.iterations[0]
+            valid[f] = True
+            prev2, prev = prev, soft[f].clone()
+        chain, centres = consistent_chain(soft, self.points, self.labels, self.joints)
+        a_p, a_c = joint_predictions(soft, self.joints)
+        return TrackResult(poses=chain, soft_poses=soft, joint_centers=centres, joint_mismatch=(a_p - a_c).norm(dim=-1),
+                           rms=rms, valid=valid, iterations=iters, warnings=warnings)
+
+    def _check_inputs(self, hull, mask, counts, centers, start_poses, anchors, anchor_weights):
+        """Checked centres (T, 3), start poses and the usable frames (T,) of :meth:`track`."""
+        T, dev, dt = hull.shape[0], hull.device, self.points.dtype
+        usable = counts >= self.options.frames.min_points
+        if centers is None:
+            hz = torch.where(mask[..., None], hull, torch.zeros_like(hull))
+            centers = hz.sum(1) / counts.clamp(min=1)[:, None].to(hull.dtype)
+        else:
+            check_shape(centers, ["T", "3"], "centers")
+        centers = centers.to(dev, dt)
+        usable = usable & torch.isfinite(centers).all(-1)
+        if start_poses is not None:
+            check_shape(start_poses, [str(T), str(NUM_SEGMENTS), "4", "4"], "start_poses")
+            start_poses = start_poses.to(dev, dt)
+        if anchors is not None:
+            check_shape(anchors, [str(T), str(self.joints.shape[0]), "3"], "anchors")
+            if anchor_weights is None:
+                raise ShapeError("anchor_weights: required with anchors")
+            check_shape(anchor_weights, [str(T), str(self.joints.shape[0])], "anchor_weights")
+        return centers, start_poses, usable
