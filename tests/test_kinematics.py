@@ -5,6 +5,9 @@ World of the analytic cases: the subject faces +x, their left is +y, up is +z.
 from __future__ import annotations
 
 import math
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -342,11 +345,35 @@ class TestPlugInGaitGolden:
             rms, n = _rms(ang[:, k], c3d["angles"][PIG_ANGLE_LABELS[j]])
             assert n >= 300 and rms.max() <= 1.0
 
+    def test_torchmocap_angles_command_as_the_readme_shows_it(self, golden, tmp_path):
+        """``torchmocap angles trial.c3d --out angles.csv`` through the installed entry point: the
+        same file as the function under it (the command was broken by a move once)."""
+        from torchmocap.io.c3d import cli_angles
+
+        out, ref = tmp_path / "angles.csv", tmp_path / "ref.csv"
+        r = subprocess.run([*_torchmocap(), "angles", str(C3D), "--out", str(out)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert cli_angles(str(C3D), str(ref)) == 0
+        assert out.read_bytes() == ref.read_bytes()
+
     def test_cli_angles_reports_user_errors(self, tmp_path, capsys):
         from torchmocap.io.c3d import cli_angles
 
         assert cli_angles(str(tmp_path / "missing.c3d"), str(tmp_path / "a.csv")) == 1
         assert "missing.c3d" in capsys.readouterr().err
+
+
+def _torchmocap() -> list[str]:
+    """The installed ``torchmocap`` console script (or the module, when it is not installed)."""
+    exe = shutil.which("torchmocap") or str(Path(sys.executable).parent / "torchmocap")
+    return [exe] if Path(exe).is_file() else [sys.executable, "-m", "torchmocap.cli"]
+
+
+def test_torchmocap_angles_command_names_a_missing_file(tmp_path):
+    r = subprocess.run([*_torchmocap(), "angles", str(tmp_path / "missing.c3d"), "--out", str(tmp_path / "a.csv")],
+                       capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "missing.c3d" in r.stderr and "Traceback" not in r.stderr
 
 
 class TestAnkleLongAxisAndShoulderISB:

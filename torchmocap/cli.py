@@ -30,7 +30,7 @@ def split_run_arguments(items: Sequence[str]) -> tuple[str | None, list[str]]:
     paths = [s for s in items if "=" not in s]
     if len(paths) > 1:
         raise ConfigError(f"expected at most one config file and key=value overrides, got {paths} "
-                          "(an override needs '=', e.g. icp.w_joint=5)")
+                          "(an override needs '=', e.g. track.terms.w_joint=5)")
     return (paths[0] if paths else None), [s for s in items if "=" in s]
 
 
@@ -75,7 +75,7 @@ def _cmd_compare(a: argparse.Namespace) -> int:
 
 
 def _cmd_angles(a: argparse.Namespace) -> int:
-    from .kinematics import cli_angles
+    from .io.c3d import cli_angles
 
     return cli_angles(a.c3d, a.out)
 
