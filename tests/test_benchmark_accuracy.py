@@ -136,8 +136,10 @@ def test_one_tiny_cell_end_to_end(bench, repo, tmp_path):
             rec["knee_flexion_error_deg"]["mean"], rec["knee_flexion_error_deg"]["sd"],
             rec["knee_adduction_error_deg"]["mean"], rec["knee_adduction_error_deg"]["sd"]]
     assert all(math.isfinite(v) for v in vals)
-    # generous: the tracker under tuning gives 40-80 mm here; a lost or mirrored track gives 150+ mm
-    assert 0 < rec["mean_joint_error_mm"] < 100
+    # measured 2026-12-19 (tuning_s057_gait_c8_clean_t6_f30_320x240): 23.3 mm, knee flexion
+    # 3.8 +- 3.4 deg; bounded about 12 mm / 4 deg above that (a lost or mirrored track gives 150+ mm)
+    assert 5 < rec["mean_joint_error_mm"] < 35
+    assert rec["knee_flexion_error_deg"]["mean"] < 8
     # the run used background subtraction of colour frames: the capture has plates, no masks
     cap = Path(rec["capture"])
     assert (cap / "background").is_dir() and not (cap / "silhouettes").exists()

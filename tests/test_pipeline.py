@@ -87,7 +87,13 @@ def test_run_writes_every_file(run_folder, capture):
     assert mn == an
     np.testing.assert_allclose(mot, ang, rtol=0, atol=1e-7)
     np.testing.assert_allclose(mt, at, rtol=0, atol=1e-7)
-    assert np.abs(ang).max() < 180
+    # against the capture's true angles (written by synth): the knees' flexion. Measured
+    # 2026-12-19: mean absolute error 21.3 deg (left; its foot is tracked turned over in this tiny
+    # 4-camera run) and 6.6 deg (right); a knee bent the wrong way or a mirrored leg gives 60+ deg
+    true_ang, _, true_names = read_angles_csv(capture / "truth" / "angles.csv")
+    knee_err = [np.abs(ang[:, an.index(k), 0] - true_ang[:, true_names.index(k), 0]).mean()
+                for k in ("left_knee", "right_knee")]
+    assert max(knee_err) < 27.0 and min(knee_err) < 12.0, knee_err
 
     # segment poses: (T, 15, 4, 4) rigid transforms, with the selected model's joints at the CSV's
     with np.load(out / "segment_poses.npz") as z:
@@ -136,7 +142,8 @@ def test_run_writes_every_file(run_folder, capture):
     assert set(rep["joint_mismatch_m"]) == set(names.JOINTS)
     assert len(rep["residual_rms_m"]) == T and all(np.isfinite(rep["residual_rms_m"]))
     for c, v in rep["silhouette_iou_mean"].items():
-        assert v is not None and 0 < v <= 1, c
+        # measured 2026-12-19: 0.773-0.794 per camera (4 cameras at 320x240); 0.05 below that
+        assert v is not None and 0.72 < v <= 1, (c, v)
 
     md = (out / "report.md").read_text()
     assert md.startswith("# torchmocap run report")
@@ -164,11 +171,11 @@ def test_joint_centres_match_the_truth(run_folder, capture):
     err_mm = np.linalg.norm(jc - truth, axis=-1) * 1000
     per_joint = dict(zip(jn, err_mm.mean(0).round(1)))
     # 4 cameras at 320x240 px, 2 cm voxels, 6 frames, a 1.57 m subject tracked with another
-    # repository body: a coarse hull. Measured 2026-12-13: 80.9 mm mean (the arms are the worst,
-    # the pelvis and legs 15-75 mm). A lost, flipped or mirrored track measured 127-150 mm and
-    # more, so 120 mm separates them; the accuracy of the method is measured by
-    # scripts/benchmark_accuracy.py, not here.
-    assert err_mm.mean() < 120.0, f"mean joint-centre error {err_mm.mean():.1f} mm; per joint {per_joint}"
+    # repository body: a coarse hull. Measured 2026-12-19: 40.1 mm mean (right elbow 72 mm, left
+    # ankle 61 mm, the shoulders 20-30 mm; 80.9 mm on 2026-12-13, before the contour rays and
+    # skinning); bounded 15 mm above that. A lost, flipped or mirrored track measured 127-150 mm
+    # and more; the accuracy of the method is measured by scripts/benchmark_accuracy.py, not here.
+    assert err_mm.mean() < 55.0, f"mean joint-centre error {err_mm.mean():.1f} mm; per joint {per_joint}"
 
 
 def test_config_round_trip_is_bit_for_bit(run_folder, capture):
