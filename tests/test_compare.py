@@ -214,8 +214,12 @@ def test_cli_compare_writes_default_folder(fake_run, capsys):
 def test_missing_run_folder(tmp_path, capsys):
     with pytest.raises(TorchmocapError, match="run folder not found"):
         compare_run(tmp_path / "nope", tmp_path / "x.c3d")
-    assert cli_compare(str(tmp_path / "nope"), str(tmp_path / "x.c3d"), None, None) == 1
-    assert "nope" in capsys.readouterr().err
+    from torchmocap.cli import main
+
+    # the command line's convention for every command: exit 2, one line naming the folder
+    assert main(["compare", "--run", str(tmp_path / "nope"), "--reference", str(tmp_path / "x.c3d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("torchmocap compare: error: ") and "nope" in err[0]
 
 
 def test_mapped_label_missing_from_c3d_is_named(fake_run, tmp_path):
@@ -273,3 +277,82 @@ def test_sync_joint_must_be_compared_and_align_option_is_checked(fake_run, tmp_p
                       offset_s=OFFSET_S)
     assert res["sync"]["signal"] == "given"
     assert res["angles"]["left_knee"]["flexion"]["bias"] == pytest.approx(FLEX_BIAS, abs=0.05)
+
+
+# ---------------------------------------------------------------------------------------------- doubtful syncs
+
+
+def _other_motion(t: np.ndarray) -> np.ndarray:
+    """A different movement: a slow bend with a faster wiggle (not the chirp of _signal)."""
+    return np.cos(2 * np.pi * 0.45 * t) ** 3 + 0.3 * np.sin(2 * np.pi * 2.3 * t + 1.0)
+
+
+def _written_pair(tmp_path, ref_curve, ref_seconds: float = 3.0, lag: float = 0.4):
+    """A 100 Hz C3D of ``ref_curve``'s knee flexion and a 30 fps, 2.5 s run of _signal's, ``lag`` late."""
+    t_ref = np.arange(0, ref_seconds, 0.01)
+    flex = 40 * (1 + ref_curve(t_ref))
+    ref = tmp_path / "ref.c3d"
+    write_c3d(ref, 100.0, angles={"LKneeAngles": np.stack([flex, 0.3 * flex, -0.1 * flex], 1)})
+    t_run = np.arange(0, 2.5, 1 / 30.0)
+    fl = 40 * (1 + _signal(t_run + lag))
+    run = tmp_path / "run"
+    run.mkdir()
+    write_angles_csv(run / "angles.csv", np.stack([fl, 0.3 * fl, -0.1 * fl], 1)[:, None], t_run, ["left_knee"])
+    return run, ref
+
+
+def test_same_trial_gives_no_sync_warning(tmp_path):
+    run, ref = _written_pair(tmp_path, _signal)
+    res = compare_run(run, ref)
+    assert abs(res["sync"]["offset_s"] - 0.4) < 1 / 30.0
+    assert res["warnings"] == []
+    assert res["sync"]["residual_ratio"] < 0.05
+    assert "Warnings" not in (run / "compare" / "compare.md").read_text()
+
+
+def test_compare_with_a_different_motion_warns(tmp_path):
+    """Another trial still gives a best lag; the result says the curves do not line up."""
+    run, ref = _written_pair(tmp_path, _other_motion)
+    res = compare_run(run, ref)
+    assert res["sync"]["correlation"] < 0.8 and res["sync"]["residual_ratio"] > 0.5
+    assert any("correlates at only" in w for w in res["warnings"]), res["warnings"]
+    assert any("do not line up" in w for w in res["warnings"]), res["warnings"]
+    saved = json.loads((run / "compare" / "compare.json").read_text())
+    assert saved["warnings"] == res["warnings"]
+    md = (run / "compare" / "compare.md").read_text()
+    assert "## Warnings" in md and "correlates at only" in md
+
+
+def test_sync_on_a_few_overlapping_frames_warns(tmp_path):
+    """A 0.25 s reference: the best lag matches 7 run frames (r = 1 over them), which proves
+    nothing; the result says so."""
+    run, ref = _written_pair(tmp_path, _other_motion, ref_seconds=0.25)
+    res = compare_run(run, ref)
+    assert res["frames_matched"] < 30
+    assert any(f"only {res['frames_matched']} of 75 run frames" in w for w in res["warnings"]), res["warnings"]
+    assert "only" in (run / "compare" / "compare.md").read_text()
+    # a given offset that leaves little overlap is flagged too
+    (tmp_path / "g").mkdir()
+    run2, ref2 = _written_pair(tmp_path / "g", _signal)
+    res = compare_run(run2, ref2, offset_s=2.0)
+    assert any("the given offset" in w for w in res["warnings"]), res["warnings"]
+
+
+def test_real_trial_gives_no_warning_and_a_different_motion_against_it_does(fake_run, tmp_path):
+    res = compare_run(fake_run, C3D, out=tmp_path / "same")
+    assert res["warnings"] == [], res["warnings"]
+    t_run = np.arange(0, 2.0, 1 / 30.0)
+    fl = 30 * (1 + _signal(t_run))
+    A = np.stack([fl, 0.3 * fl, -0.1 * fl], 1)
+    run = tmp_path / "chirp"
+    run.mkdir()
+    write_angles_csv(run / "angles.csv", np.stack([A, A], 1), t_run, ["left_knee", "right_knee"])
+    res = compare_run(run, C3D, out=tmp_path / "other")
+    assert res["warnings"], res["sync"]
+
+
+def test_cli_compare_prints_the_sync_warnings(tmp_path, capsys):
+    run, ref = _written_pair(tmp_path, _other_motion)
+    assert cli_compare(str(run), str(ref), None, None) == 0
+    captured = capsys.readouterr()
+    assert "correlates at only" in captured.out + captured.err

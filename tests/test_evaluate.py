@@ -253,3 +253,119 @@ def test_run_folder_report_draws_the_truth_angles_of_the_run_frames(tmp_path, mo
         np.testing.assert_allclose(seen["t"][j], tr["angles"][j][frames], rtol=0, atol=1e-9)
     ev = json.loads((out / "report.json").read_text())["evaluation"]
     assert ev["knee_flexion_error_deg"]["mean"] == pytest.approx(1.0, abs=1e-6)
+
+
+# ---------------------------------------------------------------------------------- the tables
+
+
+def _md_rows(md: str) -> tuple[list[str], dict[str, list[str]]]:
+    """The header and the rows (first cell -> cells) of the first Markdown table in ``md``."""
+    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+    return cells[0], {r[0]: r for r in cells[2:]}
+
+
+def test_markdown_table_columns_are_the_union_of_the_rows():
+    from torchmocap.report import markdown_table
+
+    md = markdown_table([{"a": 1, "b": 2.0}, {"a": 3, "c": float("nan"), "b": None}, {"d": "x"}], floatfmt="{:.1f}")
+    header, rows = _md_rows(md)
+    assert header == ["a", "b", "c", "d"]  # in order of first appearance
+    assert rows["1"] == ["1", "2.0", "", ""]  # a missing key: an empty cell
+    assert rows["3"] == ["3", "—", "—", ""]  # NaN and None: a dash
+    assert rows[""] == ["", "", "", "x"]
+    assert _md_rows(markdown_table([{"a": 1, "b": 2}], ["b"]))[0] == ["b"]  # explicit columns win
+
+
+def test_evaluation_md_shows_the_angle_errors(tmp_path):
+    """evaluation.md's table carries the MAE and CMC of every angle row (they were dropped with the
+    columns of the first, a joint row, and every angle row read — | — | —)."""
+    run, truth_csv, _ = _fake_run(tmp_path, knee_bias=2.0)
+    assert cli_evaluate(str(run), str(truth_csv)) == 0
+    ev = json.loads((run / "evaluation" / "evaluation.json").read_text())
+    header, rows = _md_rows((run / "evaluation" / "evaluation.md").read_text())
+    assert header == ["joint", "mean (mm)", "RMS (mm)", "max (mm)", "MAE (deg)", "CMC"]
+    mae, cmc_ = header.index("MAE (deg)"), header.index("CMC")
+    for j in ANGLE_JOINTS:
+        for comp in ("flexion", "adduction", "rotation"):
+            row = rows[f"{j} {comp}"]
+            want = ev["angles"][j][comp]
+            assert row[mae] == f"{want['mae_deg']:.2f}" and row[cmc_] == f"{want['cmc']:.2f}", (j, comp, row)
+            assert row[1:4] == ["—"] * 3  # no millimetres for an angle
+    assert rows["left_knee flexion"][mae] == "2.00"
+    assert rows["neck"][1] == "10.00" and rows["neck"][mae] == ""  # joint rows: no angle columns
+
+
+# ---------------------------------------------------------------------------------- truth of another capture
+
+
+def test_truth_of_another_capture_is_refused():
+    """A run of 10 frames at 30 fps against the truth of a 40-frame capture at 25 fps: refused,
+    naming both and the two rates, instead of a large error from mismatched frames."""
+    from torchmocap.analysis.evaluate import check_frame_times
+
+    run_t = np.arange(10) / 30.0
+    tr = _truth(40)
+    tr["times"] = np.arange(40) / 25.0
+    tr["path"] = "other/ground_truth.csv"
+    with pytest.raises(TorchmocapError, match=r"other/ground_truth\.csv.*25 fps.*runs/r1.*30 fps"):
+        evaluate_arrays(tr["joints"][:10], tr["angles"], tr, frames=np.arange(10), times=run_t, run="runs/r1")
+    with pytest.raises(TorchmocapError, match="25 fps"):
+        check_frame_times(run_t, None, tr, "runs/r1")
+    # the same rate but another time span: the truth does not cover the run's times
+    tr["times"] = 2.0 + np.arange(40) / 30.0
+    with pytest.raises(TorchmocapError, match=r"does not cover.*runs/r1|runs/r1.*does not cover"):
+        evaluate_arrays(tr["joints"][:10], {}, tr, frames=np.arange(10), times=run_t, run="runs/r1")
+    # fewer truth frames than the run uses: both named
+    tr["times"] = np.arange(40) / 30.0
+    with pytest.raises(TorchmocapError, match=r"ground_truth\.csv: truth has 40 frames but runs/r1 uses frame 45"):
+        evaluate_arrays(tr["joints"][:3], {}, tr, frames=np.array([43, 44, 45]), times=np.arange(43, 46) / 30.0,
+                        run="runs/r1")
+
+
+def test_matching_truth_times_pass_and_rows_are_found_by_time():
+    """Frame times within a quarter frame pass; without frame indices the truth rows nearest in
+    time are used (a run that started at frame 5)."""
+    from torchmocap.analysis.evaluate import check_frame_times
+
+    tr = _truth(20, with_angles=False)
+    t = np.arange(5, 12) / 30.0
+    np.testing.assert_array_equal(check_frame_times(t + 0.002, None, tr), np.arange(5, 12))
+    np.testing.assert_array_equal(check_frame_times(t, np.arange(5, 12), tr), np.arange(5, 12))
+    ev = evaluate_arrays(tr["joints"][5:12] + [0, 0, 0.01], {}, tr, times=t)
+    assert ev["mean_joint_error_mm"] == pytest.approx(10.0, abs=1e-9)
+    with pytest.raises(TorchmocapError, match="does not cover"):
+        check_frame_times(t + 0.4 / 30, np.arange(5, 12), tr)  # 0.4 frame off
+
+
+def test_run_folder_refuses_the_truth_of_another_capture(tmp_path):
+    """write_run_folder (what Pipeline.run(..., truth=...) and the demo call) checks the truth's
+    times against the run's: a truth written at 25 fps for a 30 fps run is refused."""
+    import torchmocap.outputs as outputs
+    from torchmocap.config import RunConfig
+    from torchmocap.pipeline import RunResult
+
+    tr = _truth(40)
+    other = tmp_path / "other" / "ground_truth.csv"
+    other.parent.mkdir()
+    write_joint_centers_csv(other, tr["joints"], np.arange(40) / 25.0, names.JOINTS)
+    frames = np.arange(10)
+    result = RunResult(out=tmp_path / "out", times=frames / 30.0, joint_centers=tr["joints"][frames],
+                       poses=np.tile(np.eye(4), (10, names.NUM_SEGMENTS, 1, 1)), angles={},
+                       valid=np.ones(10, bool), report={"frames": frames.tolist(), "fps": 30.0}, model_name="m")
+    cfg = RunConfig()
+    cfg.output.overlays = False
+    cfg.output.plots = False
+    (tmp_path / "out").mkdir()
+    with pytest.raises(TorchmocapError, match=r"other/ground_truth\.csv.*25 fps.*out.*30 fps"):
+        outputs.write_run_folder(tmp_path / "out", result, cfg, truth=other)
+
+
+def test_cli_evaluate_refuses_the_truth_of_another_capture(tmp_path):
+    run, _, _ = _fake_run(tmp_path, T=10)
+    tr = _truth(40)
+    other = tmp_path / "other" / "ground_truth.csv"
+    other.parent.mkdir()
+    write_joint_centers_csv(other, tr["joints"], np.arange(40) / 25.0, names.JOINTS)
+    with pytest.raises(TorchmocapError, match=r"other/ground_truth\.csv.*25 fps.*run.*30 fps"):
+        cli_evaluate(str(run), str(other))

@@ -5,9 +5,7 @@ World of the analytic cases: the subject faces +x, their left is +y, up is +z.
 from __future__ import annotations
 
 import math
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +13,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from _cli import torchmocap as _torchmocap
 from torchmocap import names as N
 from torchmocap.errors import ShapeError, TorchmocapError
 from torchmocap.kinematics import (
@@ -357,22 +356,22 @@ class TestPlugInGaitGolden:
         assert out.read_bytes() == ref.read_bytes()
 
     def test_cli_angles_reports_user_errors(self, tmp_path, capsys):
+        from torchmocap.cli import main
         from torchmocap.io.c3d import cli_angles
 
-        assert cli_angles(str(tmp_path / "missing.c3d"), str(tmp_path / "a.csv")) == 1
-        assert "missing.c3d" in capsys.readouterr().err
-
-
-def _torchmocap() -> list[str]:
-    """The installed ``torchmocap`` console script (or the module, when it is not installed)."""
-    exe = shutil.which("torchmocap") or str(Path(sys.executable).parent / "torchmocap")
-    return [exe] if Path(exe).is_file() else [sys.executable, "-m", "torchmocap.cli"]
+        with pytest.raises(TorchmocapError, match="missing.c3d"):
+            cli_angles(str(tmp_path / "missing.c3d"), str(tmp_path / "a.csv"))
+        # through the command line: exit 2, one line naming the file (the convention of every command)
+        assert main(["angles", str(tmp_path / "missing.c3d"), "--out", str(tmp_path / "a.csv")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("torchmocap angles: error: ") and "missing.c3d" in err[0]
 
 
 def test_torchmocap_angles_command_names_a_missing_file(tmp_path):
     r = subprocess.run([*_torchmocap(), "angles", str(tmp_path / "missing.c3d"), "--out", str(tmp_path / "a.csv")],
                        capture_output=True, text=True)
-    assert r.returncode == 1
+    assert r.returncode == 2
+    assert r.stderr.startswith("torchmocap angles: error: ")
     assert "missing.c3d" in r.stderr and "Traceback" not in r.stderr
 
 

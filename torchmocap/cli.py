@@ -1,8 +1,10 @@
 """The ``torchmocap`` command line.
 
-Every sub-command turns a :class:`~torchmocap.errors.TorchmocapError` (bad input) into one line on
-stderr and a non-zero exit code, without a traceback. Anything else is a bug and keeps its
-traceback.
+Every sub-command reports a user error the same way: exit code 2 and one line
+``torchmocap <sub-command>: error: <message>`` on stderr, without a traceback (as argparse does for
+a bad option). User errors are a :class:`~torchmocap.errors.TorchmocapError` (bad input, a missing
+file the code checked for) and an ``OSError`` about a named file (an output folder that does not
+exist, a file that cannot be read or written). Anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from .errors import TorchmocapError
 def _cmd_demo(a: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    return run_demo(out=a.out, overwrite=True, device=a.device, frames=a.frames, cameras=a.cameras)
+    return run_demo(out=a.out, overwrite=a.overwrite, device=a.device, frames=a.frames, cameras=a.cameras)
 
 
 def split_run_arguments(items: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -92,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--device", default="cpu", help="cpu or cuda")
     d.add_argument("--frames", type=int, default=None, help="number of frames (default: built-in)")
     d.add_argument("--cameras", type=int, default=None, help="number of cameras (default: built-in)")
+    d.add_argument("--overwrite", action="store_true",
+                   help="replace an existing, non-empty --out folder (deleted first, whole)")
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="track a capture folder and write a run folder")
@@ -102,7 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="capture folder; repeat to process several captures with one loaded model")
     r.add_argument("--out", required=True, help="run folder (one sub-folder per capture when several)")
     r.add_argument("--device", default=None, help="cpu or cuda (overrides the config's device)")
-    r.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace an existing run folder (its old contents, evaluation/ and compare/ "
+                        "included, are deleted first)")
     r.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("synth", help="write a synthetic capture folder with ground truth")
@@ -145,6 +151,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The exit code of a user error (argparse's own for a bad option).
+USER_ERROR = 2
+
+
+def user_error(args: argparse.Namespace, message: str) -> int:
+    """Print ``torchmocap <sub-command>: error: <message>`` (one line) and return :data:`USER_ERROR`."""
+    command = " ".join(c for c in (args.command, getattr(args, "calib_command", None)) if c)
+    line = " ".join(ln.strip() for ln in message.splitlines() if ln.strip())
+    print(f"torchmocap {command}: error: {line}", file=sys.stderr)
+    return USER_ERROR
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     # argparse gives a sub-command's positionals only one stretch of the command line, so the
@@ -158,8 +176,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(func(args) or 0)
     except TorchmocapError as e:
-        print(f"torchmocap {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return user_error(args, str(e))
+    except OSError as e:
+        if e.filename is None:  # not about a file the user named: keep the traceback
+            raise
+        return user_error(args, f"{e.filename}: {e.strerror or e}")
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

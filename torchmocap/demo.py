@@ -23,10 +23,23 @@ DEMO_SIZE = (480, 360)
 DEMO_FPS = 30.0
 
 
-def run_demo(out: str | Path = "runs/demo", overwrite: bool = True, device: str = "cpu",
+def run_demo(out: str | Path = "runs/demo", overwrite: bool = False, device: str = "cpu",
              frames: int | None = None, cameras: int | None = None, subject: int = DEMO_SUBJECT,
              motion: str = "gait", seed: int = 0, overrides: tuple[str, ...] = ()) -> int:
-    """Synthesise the example into ``out/capture``, track it into ``out``, print a summary."""
+    """Synthesise the example into ``out/capture``, track it into ``out``, print a summary.
+
+    Raises:
+        TorchmocapError: ``out`` exists and is not empty and ``overwrite`` is off (with it, ``out``
+            is deleted whole first); ``frames`` < 1 or ``cameras`` < 2.
+    """
+    from .errors import ConfigError
+    from .utils import fresh_folder
+
+    if frames is not None and frames < 1:
+        raise ConfigError(f"--frames: expected at least 1, got {frames}")
+    if cameras is not None and cameras < 2:
+        raise ConfigError(f"--cameras: expected at least 2 (the hull needs two views), got {cameras}")
+    fresh_folder(out, overwrite)
     from .body import load_repository
     from .cameras import ring_rig
     from .synthetic.motions import get_motion
@@ -35,8 +48,8 @@ def run_demo(out: str | Path = "runs/demo", overwrite: bool = True, device: str 
     from .synthetic.synth import NoiseOptions, subject_with_own_chain, synthesize
 
     out = Path(out)
-    T = frames or DEMO_FRAMES
-    C = cameras or DEMO_CAMERAS
+    T = DEMO_FRAMES if frames is None else frames
+    C = DEMO_CAMERAS if cameras is None else cameras
     t0 = time.perf_counter()
     repo = load_repository()
     truth_model = subject_with_own_chain(repo.model(subject).double(), 0.015, seed=seed)
@@ -53,7 +66,7 @@ def run_demo(out: str | Path = "runs/demo", overwrite: bool = True, device: str 
     cfg_path = Path(__file__).resolve().parent / "configs" / "demo.yaml"
     cfg = load_config(cfg_path if cfg_path.is_file() else None, [f"device={device}", *overrides])
     pipe = Pipeline(cfg, repository=repo)
-    res = pipe.run(cap, out, overwrite=overwrite, truth=cap / "ground_truth.csv")
+    res = pipe.run(cap, out, truth=cap / "ground_truth.csv")  # out was emptied above
     res.report["timings_s"]["synthesis"] = t_synth
     print_summary(res)
     print(f"  run folder     : {out} (report.md, overlays/, joint_centers.csv, angles.csv, ...)")

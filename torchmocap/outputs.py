@@ -39,15 +39,27 @@ MODEL_EDGE_RGB = (0, 255, 255)
 
 
 def prepare_run_folder(out: str | Path, overwrite: bool) -> Path:
-    """Create ``out``; refuse a folder that already holds a run unless ``overwrite``."""
+    """Create ``out``; refuse a folder that already holds a run unless ``overwrite``.
+
+    ``overwrite`` empties the old run folder first, ``evaluation/`` and ``compare/`` included, so
+    nothing of the old run is left beside the new one. A capture folder inside it (a sub-folder
+    holding ``images/`` or ``videos/``, as the demo's ``capture/``) is kept; a run folder that is
+    itself a capture folder is refused.
+    """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise TorchmocapError(f"--out {out} exists and is not a folder")
     if out.is_dir() and any((out / m).exists() for m in RUN_MARKERS):
         if not overwrite:
             raise TorchmocapError(f"{out} already holds a run; choose another --out or pass --overwrite")
-        for sub in ("plots", "overlays"):
-            shutil.rmtree(out / sub, ignore_errors=True)
+        if (out / "images").is_dir() or (out / "videos").is_dir():
+            raise TorchmocapError(f"--out {out} is a capture folder too; --overwrite would delete the capture, "
+                                  "choose another --out")
+        for entry in out.iterdir():
+            if entry.is_symlink() or not entry.is_dir():
+                entry.unlink()
+            elif not any(p.name in ("images", "videos") and p.is_dir() for p in entry.rglob("*")):
+                shutil.rmtree(entry)
     out.mkdir(parents=True, exist_ok=True)
     return out
 
@@ -203,7 +215,8 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
 
         tr = read_truth(truth)
         frames = np.asarray(rep["frames"])
-        rep["evaluation"] = evaluate_arrays(result.joint_centers, result.angles, tr, frames=frames)
+        rep["evaluation"] = evaluate_arrays(result.joint_centers, result.angles, tr, frames=frames,
+                                            times=np.asarray(times), run=str(result.out or out))
         if "angles" in tr:  # the run's frames of the truth angles, for the knee plot
             truth_angles = {j: np.asarray(a)[frames] for j, a in tr["angles"].items()}
     write_json(out / "report.json", rep)

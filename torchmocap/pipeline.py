@@ -32,6 +32,10 @@ from .errors import ConfigError, TorchmocapError
 #: Silhouettes are kept for the IoU check at most this many pixels on their longer side.
 IOU_MAX_SIDE = 320
 
+#: :meth:`Pipeline.run` writes the run folder's files into this folder inside ``--out`` and moves
+#: them into ``--out`` once the run has succeeded (a failed run leaves no half-written folder).
+STAGING_FOLDER = ".torchmocap-partial"
+
 
 @dataclass
 class HullSequence:
@@ -70,6 +74,12 @@ class HullSequence:
     warnings: list[str] = field(default_factory=list)
     landmarks: Optional[tuple[torch.Tensor, torch.Tensor]] = None
     rays: Optional[Any] = None
+    silhouette_method: Optional[str] = None
+    """The silhouette method the masks came from (``masks``, ``plate``, ``median``, ``mediapipe``)."""
+    cameras: Optional[list[str]] = None
+    """The cameras' names, in the order of the masks' camera axis."""
+    capture: Optional[str] = None
+    """The capture folder."""
 
 
 @dataclass
@@ -446,7 +456,9 @@ class Pipeline:
             rays = ContourRays(*(torch.cat(x) for x in zip(*rays)))
         return HullSequence(P, Q, torch.tensor(lens, device=self.device), cat("volume"), cat("top"),
                             cat("center"), cat("bbox_min"), cat("bbox_max"), valid,
-                            torch.cat(small), small_sizes, indices, warnings, landmarks, rays or None)
+                            torch.cat(small), small_sizes, indices, warnings, landmarks, rays or None,
+                            silhouette_method=state.method, cameras=list(capture.cameras),
+                            capture=str(capture.folder))
 
     # ------------------------------------------------------------------ body model
     def select_model(self, hulls: HullSequence):
@@ -457,17 +469,17 @@ class Pipeline:
         ``body.hull_volume_factor`` before matching (see docs/pipeline.md).
         """
         b = self.config.body
-        repo = self.repository
         info: dict[str, Any] = {}
         if b.model is not None:
+            repo = self.repository
             idx = int(b.model)
             info["selected"] = idx
             info["reason"] = "body.model set in the config"
         else:
             v = hulls.valid.cpu().numpy()
             if not v.any():
-                raise TorchmocapError("no frame gave a non-empty hull; check the silhouettes "
-                                      "(report.md) and the calibration")
+                raise TorchmocapError(self._empty_hull_message(hulls))
+            repo = self.repository
             first = np.nonzero(v)[0][: b.select_frames]
             stature = float(np.median(hulls.top.cpu().numpy()[first]))
             volume = float(np.median(hulls.volume.cpu().numpy()[first])) / b.hull_volume_factor
@@ -478,6 +490,39 @@ class Pipeline:
         model = repo.model(idx, dtype=self.dtype, device=self.device)
         info.update(name=model.name, stature=float(model.stature), volume=float(model.volume), sex=model.sex)
         return model, info
+
+    def _empty_hull_message(self, hulls: HullSequence) -> str:
+        """What to check when no frame gave a hull: the masks' foreground per camera says whether
+        the silhouettes or the calibration is at fault."""
+        T = len(hulls.frames)
+        where = f"{hulls.capture}: " if hulls.capture else ""
+        method = hulls.silhouette_method or self.config.silhouettes.method
+        asked = self.config.silhouettes.method
+        how = f"silhouettes.method={asked}" + (f" chose {method}" if asked != method else "")
+        fg = None
+        if hulls.masks_small is not None and hulls.small_sizes is not None:
+            m = hulls.masks_small
+            area = (hulls.small_sizes[:, 0] * hulls.small_sizes[:, 1]).to(torch.float64)  # (C,) valid pixels
+            fg = (m.sum(dim=(0, 2, 3)).to(torch.float64) / (max(m.shape[0], 1) * area.clamp(min=1))).tolist()
+        cams = hulls.cameras or [f"camera {k}" for k in range(len(fg or []))]
+        share = ", ".join(f"{c} {100 * f:.1f}%" for c, f in zip(cams, fg)) if fg is not None else "unknown"
+        if fg is not None and max(fg) < 1e-4:
+            hint = ("the masks are empty: "
+                    + ("the capture's silhouettes/ images are blank (non-zero pixels are the person); check "
+                       "them, or have them cut from the frames with silhouettes.method=median, mediapipe or "
+                       "plate (with background/ plates)"
+                       if method == "masks" else
+                       f"the {method} method found no foreground; lower silhouettes.params.intensity_threshold "
+                       "or try silhouettes.method=mediapipe (see docs/silhouettes.md)"))
+        elif fg is not None and min(fg) > 0.9:
+            hint = ("the masks cover nearly every pixel: the background does not match the frames; check "
+                    "background/ or try silhouettes.method=median or mediapipe (see docs/silhouettes.md)")
+        else:
+            hint = ("the masks are not empty, so the cameras' viewing cones do not meet: check the calibration "
+                    "(`torchmocap calib show`; units, camera names matched to the right videos), hull.bounds "
+                    f"and hull.min_views ({self.config.hull.min_views} cameras must see each voxel)")
+        return (f"{where}no frame of {T} gave a non-empty visual hull ({how}); share of foreground pixels per "
+                f"camera: {share}; {hint}")
 
     def scale_model(self, model, hulls: HullSequence, info: dict[str, Any]):
         """Scale the selected model uniformly (about the floor origin) to the hull's stature.
@@ -680,17 +725,62 @@ class Pipeline:
     # ------------------------------------------------------------------ the whole run
     def run(self, capture_dir: str | Path, out: str | Path | None = None, overwrite: bool = False,
             truth: str | Path | None = None) -> RunResult:
-        """Run every stage on a capture folder and write the run folder ``out`` (if given)."""
+        """Run every stage on a capture folder and write the run folder ``out`` (if given).
+
+        The run folder's files are written into a staging folder inside ``out``
+        (:data:`STAGING_FOLDER`) and moved into ``out`` only once every stage and every file has
+        succeeded. When a stage or a writer raises, the staging folder is removed, and so is
+        ``out`` (with any parent folder) if this call created it, or if it held a run that
+        ``overwrite`` cleared and nothing is left in it: a failed run leaves no empty or
+        half-written run folder. A folder that existed without a run is left as it was. The error
+        is raised unchanged (docs/run_folder.md, "A failed run").
+
+        Args:
+            capture_dir: the capture folder.
+            out: the run folder; None to only return the result.
+            overwrite: replace a run already in ``out``.
+            truth: a ground-truth joint-centre CSV to evaluate the run against (report.json's
+                ``evaluation``).
+
+        Returns:
+            The :class:`RunResult`.
+        """
         from .utils import torch_threads
 
         with torch_threads(self.config.threads or None):
-            return self._run(capture_dir, out, overwrite, truth)
+            if out is None:
+                return self._run(capture_dir, None, None, truth)
+            return self._run_into(capture_dir, Path(out), overwrite, truth)
 
-    def _run(self, capture_dir, out, overwrite, truth) -> RunResult:
-        from .outputs import prepare_run_folder, write_run_folder
+    def _run_into(self, capture_dir, out: Path, overwrite: bool, truth) -> RunResult:
+        """:meth:`_run` into a staging folder, published into ``out`` on success only."""
+        import shutil
+
+        from .outputs import RUN_MARKERS, prepare_run_folder
+
+        created = next((p for p in reversed([out, *out.parents]) if not p.exists()), None)
+        held_run = out.is_dir() and any((out / m).exists() for m in RUN_MARKERS)
+        out_path = prepare_run_folder(out, overwrite)
+        stage = out_path / STAGING_FOLDER
+        try:
+            shutil.rmtree(stage, ignore_errors=True)  # left by a killed run
+            stage.mkdir()
+            result = self._run(capture_dir, out_path, stage, truth)
+            _publish(stage, out_path)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            if created is not None:
+                shutil.rmtree(created, ignore_errors=True)
+            elif held_run and out_path.is_dir() and not any(out_path.iterdir()):
+                out_path.rmdir()  # the old run was cleared by overwrite, the new one failed
+            raise
+        return result
+
+    def _run(self, capture_dir, out_path: Path | None, stage: Path | None, truth) -> RunResult:
+        """Every stage; the run folder's files go to ``stage`` (result.out says ``out_path``)."""
+        from .outputs import write_run_folder
 
         self.timings = {}
-        out_path = prepare_run_folder(out, overwrite) if out is not None else None
         t_all = time.perf_counter()
         capture = self.open_capture(capture_dir)
         indices = self.frame_indices(capture)
@@ -752,15 +842,31 @@ class Pipeline:
         result = RunResult(out_path, times, jc, res.poses.detach().cpu().double().numpy(), angles, valid, report,
                            model.name, res.soft_poses.detach().cpu().double().numpy(),
                            self.tracked_joints.detach().cpu().double().numpy())
-        if out_path is not None:
-            write_run_folder(out_path, result, self.config, capture=capture, model=model, truth=truth,
+        if stage is not None:
+            write_run_folder(stage, result, self.config, capture=capture, model=model, truth=truth,
                              pipeline=self)
             if refinement is not None:
                 from .calibration import write_calibration
 
-                write_calibration(capture.rig.to("cpu", torch.float64), out_path / "calibration_refined.toml")
+                write_calibration(capture.rig.to("cpu", torch.float64), stage / "calibration_refined.toml")
         capture.close()
         return result
+
+
+def _publish(stage: Path, out: Path) -> None:
+    """Move every entry of the staging folder into ``out`` (replacing those of the same name) and
+    remove the staging folder."""
+    import os
+    import shutil
+
+    for src in sorted(stage.iterdir()):
+        dst = out / src.name
+        if dst.is_dir() and not dst.is_symlink():
+            shutil.rmtree(dst)
+        elif dst.exists() or dst.is_symlink():
+            dst.unlink()
+        os.replace(src, dst)
+    stage.rmdir()
 
 
 def cli_run(config: str | None, captures: Sequence[str], out: str, overrides: Sequence[str],

@@ -113,16 +113,32 @@ def plot_knee_angles(path: Path, times: np.ndarray, angles: Mapping[str, np.ndar
 
 def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None,
                    floatfmt: str = "{:.3g}") -> str:
-    """A GitHub Markdown table from a list of dicts."""
+    """A GitHub Markdown table from a list of dicts.
+
+    Rows need not share their keys: an evaluation's table, for instance, has joint rows with
+    millimetre columns and angle rows that add ``MAE (deg)`` and ``CMC``.
+
+    Args:
+        rows: one dict per row, column name -> value.
+        columns: the columns, in order; default the union of the rows' keys in order of first
+            appearance (the first row's keys, then any new key of the second row, ...).
+        floatfmt: format of a finite float.
+
+    Returns:
+        The table as text ("" without rows). A missing key gives an empty cell; NaN, infinity
+        and None give "—".
+    """
     if not rows:
         return ""
-    cols = list(columns or rows[0].keys())
+    cols = list(columns) if columns is not None else list(dict.fromkeys(k for r in rows for k in r))
 
     def fmt(v: Any) -> str:
+        if v is None:
+            return "—"
         if isinstance(v, float):
             return "—" if not np.isfinite(v) else floatfmt.format(v)
         return str(v)
 
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    out += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    out += ["| " + " | ".join(fmt(r[c]) if c in r else "" for c in cols) + " |" for r in rows]
     return "\n".join(out)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import shutil
+from pathlib import Path
 from typing import Iterator
 
 import torch
@@ -25,6 +27,45 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def fresh_folder(path: str | Path, overwrite: bool, option: str = "--out") -> Path:
+    """Make ``path`` an empty folder to write a new output into (``synth``, ``demo``).
+
+    An existing non-empty folder is refused unless ``overwrite``, which deletes it whole first, so
+    that nothing of an earlier output (other cameras, more frames, an old evaluation) is left mixed
+    with the new one.
+
+    Raises:
+        TorchmocapError: ``path`` is a file; it is a non-empty folder and ``overwrite`` is off; or
+            ``overwrite`` would delete the current working directory or a folder above it.
+    """
+    path = check_fresh_folder(path, overwrite, option)
+    if path.is_dir() and any(path.iterdir()):
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def check_fresh_folder(path: str | Path, overwrite: bool, option: str = "--out") -> Path:
+    """The checks of :func:`fresh_folder` without touching anything (to refuse before a long job).
+
+    Raises:
+        TorchmocapError: as :func:`fresh_folder`.
+    """
+    from .errors import TorchmocapError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise TorchmocapError(f"{option} {path} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()):
+        if not overwrite:
+            raise TorchmocapError(f"{option} {path} is not empty; choose another {option} or pass --overwrite "
+                                  "(which deletes the folder first)")
+        here, target = Path.cwd().resolve(), path.resolve()
+        if here == target or target in here.parents:
+            raise TorchmocapError(f"{option} {path} holds the current folder; refusing to delete it")
+    return path
 
 
 def smallest_rotation(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -23,6 +23,15 @@ Convention:
     done unless ``align_space="rigid"`` (a least-squares rotation + translation over all mapped
     joint centres, :func:`roma.rigid_points_registration`).
 
+Warnings (``warnings`` of the result, a section of ``compare.md``):
+    The cross-correlation always returns a best lag, even between two unrelated trials, so the
+    result says when the synchronisation is not to be trusted: when the trials overlap, after the
+    offset, over fewer than :data:`MIN_SYNC_FRAMES` run frames or :data:`MIN_SYNC_SECONDS`
+    seconds, or over less than :data:`MIN_SYNC_FRACTION` of the shorter trial; when the peak
+    correlation is below :data:`MIN_SYNC_CORRELATION`; or when the sync signal's residual after
+    the offset (its SD once the constant bias is removed) exceeds :data:`MAX_SYNC_RESIDUAL` of
+    the reference signal's own SD.
+
 Map file (YAML, both sections optional, a value is one label or a list tried in order)::
 
     joint_centers:          # our joint -> C3D point label
@@ -35,6 +44,7 @@ Map file (YAML, both sections optional, a value is one label or a list tried in 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -51,6 +61,8 @@ __all__ = [
     "estimate_offset",
     "resample",
     "agreement",
+    "sync_residual",
+    "check_sync",
     "compare_run",
     "cli_compare",
 ]
@@ -75,6 +87,25 @@ DEFAULT_MAP: dict[str, dict[str, list[str]]] = {
 """Default map for Plug-in Gait C3D files: explicit ``*JC`` labels first, then PiG segment points."""
 
 _MAP_KEYS = ("joint_centers", "angles", "sync")
+
+MIN_SYNC_FRAMES = 30
+"""Fewest overlapping run frames a trusted sync rests on. A correlation peak over a handful of
+samples of a smooth curve is found between any two trials (six frames of two unrelated motions
+correlate at 0.9 by chance easily); 30 is one second at 30 fps."""
+MIN_SYNC_SECONDS = 1.0
+"""Shortest overlap a trusted sync rests on: about one gait cycle (a stride lasts 1.0-1.2 s). Over
+less than one cycle of a quasi-periodic movement the correlation cannot tell one cycle's phase
+from another's."""
+MIN_SYNC_FRACTION = 0.5
+"""Least share of the shorter trial's duration the overlap must cover (what
+:func:`estimate_offset` requires by default; a given offset may leave less)."""
+MIN_SYNC_CORRELATION = 0.8
+"""Least peak correlation of a trusted sync: the same movement seen by two systems correlates at
+0.95 and more (knee flexion), two unrelated trials lower."""
+MAX_SYNC_RESIDUAL = 0.5
+"""Largest SD of the sync signal's difference after the offset (bias removed), as a fraction of
+the reference signal's SD. Equal curves give 0; two uncorrelated curves of equal spread give
+sqrt(2) ≈ 1.4; a correlation of 0.88 between equal spreads gives 0.5."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -434,7 +465,9 @@ def compare_run(run: str | Path, reference: str | Path, joint_map: str | Path | 
             joint centres onto the reference's first, rotation + translation).
 
     Returns:
-        The JSON-able result: ``sync``, ``angles`` (joint -> component -> agreement, degrees),
+        The JSON-able result: ``sync`` (with ``residual_sd`` and ``residual_ratio``, see
+        :func:`sync_residual`), ``warnings`` (:func:`check_sync`: a sync resting on few frames or
+        on curves that do not line up), ``angles`` (joint -> component -> agreement, degrees),
         ``joint_centers`` (joint -> errors, mm), ``table`` rows, ``files``.
 
     Raises:
@@ -460,8 +493,8 @@ def compare_run(run: str | Path, reference: str | Path, joint_map: str | Path | 
     rate = float(c3d["rate"])
     t_ref = np.arange(c3d["frames"]) / rate
     t_run = r["times"]
+    sig, a_sync, b_sync = _sync_channels(jm["sync"], r, c3d["angles"], c3d["points"], amap, jmap)
     if offset_s is None:
-        sig, a_sync, b_sync = _sync_channels(jm["sync"], r, c3d["angles"], c3d["points"], amap, jmap)
         sync = estimate_offset(t_run, a_sync, t_ref, b_sync, max_offset_s=max_offset_s)
         sync["signal"] = sig
     else:
@@ -469,10 +502,14 @@ def compare_run(run: str | Path, reference: str | Path, joint_map: str | Path | 
     sync["offset_run_frames"] = sync["offset_s"] * r["fps"]
     tq = t_run + sync["offset_s"]
     matched = np.isfinite(resample(t_ref, np.zeros(len(t_ref)), tq))
+    sync.update(sync_residual(a_sync, resample(t_ref, b_sync, tq)))
+    sync_warnings = check_sync(sync, int(matched.sum()), r["fps"], len(t_run), float(t_run[-1] - t_run[0]),
+                               float(t_ref[-1] - t_ref[0]) if len(t_ref) > 1 else 0.0, sig)
 
     result: dict[str, Any] = {"run": str(run), "reference": ref, "run_fps": r["fps"], "reference_rate": rate,
                               "run_frames": len(t_run), "reference_frames": int(c3d["frames"]),
-                              "frames_matched": int(matched.sum()), "sync": sync, "align_space": align_space,
+                              "frames_matched": int(matched.sum()), "sync": sync, "warnings": sync_warnings,
+                              "align_space": align_space,
                               "map": {"angles": amap, "joint_centers": jmap},
                               # default-map joints the run has but the C3D lacks a label for
                               "unmatched": {"angles": sorted(set(r["angles"]) & set(jm["angles"]) - set(amap)),
@@ -532,6 +569,76 @@ def compare_run(run: str | Path, reference: str | Path, joint_map: str | Path | 
     return result
 
 
+def sync_residual(run: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    """How well the sync signal agrees once the clocks are lined up.
+
+    Args:
+        run: (T, K) the run's sync channels.
+        ref: (T, K) the reference's, sampled at the run's times plus the offset (NaN outside).
+
+    Returns:
+        ``residual_sd``: mean over the channels of the SD of ``run - ref`` (the constant bias
+        removed; the signal's unit: degrees or metres), and ``residual_ratio``: the mean over the
+        channels of that SD divided by the reference channel's SD (NaN where no channel has two
+        finite pairs or the reference is flat).
+    """
+    run = np.asarray(run, dtype=np.float64).reshape(len(run), -1)
+    ref = np.asarray(ref, dtype=np.float64).reshape(len(ref), -1)
+    sds, ratios = [], []
+    for a, b in zip(run.T, ref.T):
+        ok = np.isfinite(a) & np.isfinite(b)
+        if ok.sum() < 2:
+            continue
+        sd = float(np.std(a[ok] - b[ok]))
+        sds.append(sd)
+        spread = float(np.std(b[ok]))
+        if spread > 0:
+            ratios.append(sd / spread)
+    return {"residual_sd": float(np.mean(sds)) if sds else float("nan"),
+            "residual_ratio": float(np.mean(ratios)) if ratios else float("nan")}
+
+
+def check_sync(sync: Mapping[str, Any], frames_matched: int, run_fps: float, run_frames: int,
+               run_duration_s: float, ref_duration_s: float, signal: str) -> list[str]:
+    """The warnings a synchronisation deserves (see the module docstring); [] when it is sound.
+
+    Args:
+        sync: :func:`estimate_offset`'s result (or ``{"offset_s": ...}`` for a given offset) with
+            :func:`sync_residual`'s keys.
+        frames_matched: run frames that have a reference sample after the offset.
+        run_fps: the run's frame rate.
+        run_frames: the run's frame count.
+        run_duration_s: the run's duration (first to last frame).
+        ref_duration_s: the reference's duration.
+        signal: what the sync signal is, for the messages.
+
+    Returns:
+        One sentence per problem, saying what was found and what to do.
+    """
+    out: list[str] = []
+    overlap_s = frames_matched / run_fps if run_fps > 0 else 0.0
+    shorter = min(run_duration_s, ref_duration_s)
+    est = "correlation" in sync
+    what = "the time offset" if est else "the given offset"
+    if frames_matched < MIN_SYNC_FRAMES or overlap_s < MIN_SYNC_SECONDS:
+        out.append(f"{what} ({sync['offset_s']:.3f} s) leaves only {frames_matched} of {run_frames} run frames "
+                   f"({overlap_s:.2f} s) overlapping the reference; a sync needs at least {MIN_SYNC_FRAMES} frames "
+                   f"and {MIN_SYNC_SECONDS:g} s to be trusted: check that the reference is the same trial, "
+                   "or give the offset (--offset)")
+    elif shorter > 0 and overlap_s < MIN_SYNC_FRACTION * shorter - 1e-9:
+        out.append(f"{what} ({sync['offset_s']:.3f} s) leaves {overlap_s:.2f} s overlapping, less than "
+                   f"{MIN_SYNC_FRACTION:.0%} of the shorter trial ({shorter:.2f} s): check the offset")
+    if est and np.isfinite(sync["correlation"]) and sync["correlation"] < MIN_SYNC_CORRELATION:
+        out.append(f"the sync signal ({signal}) correlates at only {sync['correlation']:.2f} at its best lag "
+                   f"(below {MIN_SYNC_CORRELATION:g}): the offset is doubtful; is the reference the same trial?")
+    ratio = sync.get("residual_ratio", float("nan"))
+    if np.isfinite(ratio) and ratio > MAX_SYNC_RESIDUAL:
+        out.append(f"after the offset, the sync signal ({signal}) differs from the reference by an SD of "
+                   f"{100 * ratio:.0f}% of the reference's own SD (more than {100 * MAX_SYNC_RESIDUAL:.0f}%): "
+                   "the two curves do not line up; is the reference the same trial?")
+    return out
+
+
 def _rigid_align(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Rotate + translate the run's (T, J, 3) points onto the reference's over all finite pairs."""
     import roma
@@ -588,6 +695,8 @@ def _markdown(res: Mapping[str, Any], od: Path) -> str:
     um = [f"{j} ({sec.replace('_', ' ')})" for sec, js in res["unmatched"].items() for j in js]
     if um:
         md.append(f"- not in the reference: {', '.join(um)}")
+    if res.get("warnings"):
+        md += ["", "## Warnings", ""] + [f"- **warning**: {w}" for w in res["warnings"]]
     md += ["", "Differences are run − reference; joint centres in mm (bias = length of the mean difference "
            "vector, r = mean Pearson r over x, y, z), angles in degrees.", ""]
     cols = ["quantity", "reference", "unit", "n", "bias", "SD", "RMS", "r", "CMC"]
@@ -605,20 +714,19 @@ def cli_compare(run: str, reference: str, map_path: str | None, out: str | None,
     and ``--align rigid`` flags).
 
     Returns:
-        0 on success, 1 on a user error (printed as one line).
-    """
-    import sys
+        0 on success.
 
+    Raises:
+        TorchmocapError: bad input; :func:`torchmocap.cli.main` prints it as one line and exits 2.
+    """
     from ..report import markdown_table
 
-    try:
-        res = compare_run(run, reference, joint_map=map_path, out=out, offset_s=offset_s,
-                          max_offset_s=max_offset_s, align_space=align_space)
-    except TorchmocapError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    res = compare_run(run, reference, joint_map=map_path, out=out, offset_s=offset_s,
+                      max_offset_s=max_offset_s, align_space=align_space)
     s = res["sync"]
     print(f"time offset {s['offset_s']:.4f} s ({s['signal']}); {res['frames_matched']} frames matched")
+    for w in res["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     print(markdown_table(res["table"], ["quantity", "unit", "bias", "SD", "RMS", "r"], floatfmt="{:.2f}"))
     print(f"wrote {res['files']['json']} and {res['files']['markdown']}")
     return 0

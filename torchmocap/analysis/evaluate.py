@@ -15,6 +15,14 @@ Metrics (frames where both run and truth are finite):
       thigh axis through a hip joint centre placed elsewhere); the rest is the curve's shape;
     - per joint and angle: bias, range-of-motion error and the coefficient of multiple correlation
       (CMC, Kadaba et al. 1989, between the two curves).
+
+Frame matching:
+    Run frame ``i`` is compared with truth row ``frames[i]`` (the capture frame index the run
+    recorded in ``segment_poses.npz``; without one, the truth row nearest in time). Given the run's
+    times, :func:`check_frame_times` first refuses a truth whose frame rate differs from the run's
+    by more than :data:`RATE_TOLERANCE` or whose rows ``frames[i]`` lie more than
+    :data:`TIME_TOLERANCE_FRAMES` of a frame away from the run's times: another capture's truth
+    would otherwise be compared frame by frame and give a large, meaningless error.
 """
 from __future__ import annotations
 
@@ -28,6 +36,11 @@ from ..errors import TorchmocapError
 
 ANGLE_NAMES = ("flexion", "adduction", "rotation")
 
+RATE_TOLERANCE = 0.01
+"""Largest relative difference between the run's and the truth's frame rates."""
+TIME_TOLERANCE_FRAMES = 0.25
+"""Largest distance, in truth frames, between a run frame's time and its truth row's time."""
+
 
 def read_truth(path: str | Path) -> dict[str, Any]:
     """Read ``ground_truth.csv`` (+ ``ground_truth_angles.csv`` if beside it)."""
@@ -39,7 +52,7 @@ def read_truth(path: str | Path) -> dict[str, Any]:
     jc, times, jn = read_joint_centers_csv(path)
     order = [jn.index(j) for j in names.JOINTS if j in jn]
     out: dict[str, Any] = {"joints": jc[:, order], "joint_names": [jn[i] for i in order], "times": times,
-                           "frames": np.arange(len(times))}
+                           "frames": np.arange(len(times)), "path": str(path)}
     candidates = [path.with_name(path.stem + "_angles.csv"), path.parent / "truth" / "angles.csv"]
     ap = next((p for p in candidates if p.is_file()), None)
     if ap is not None:
@@ -65,15 +78,92 @@ def cmc(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(r)) if r >= 0 else float("nan")
 
 
+def _median_step(t: np.ndarray) -> float:
+    """Median spacing of the finite, increasing (N,) times; NaN with fewer than two."""
+    d = np.diff(np.asarray(t, dtype=np.float64)[np.isfinite(t)])
+    d = d[d > 0]
+    return float(np.median(d)) if len(d) else float("nan")
+
+
+def check_frame_times(times: np.ndarray, frames: np.ndarray | None, truth: Mapping[str, Any],
+                      run: str = "the run") -> np.ndarray:
+    """Check that the truth's rows ``frames`` are the run's frames, by their times.
+
+    Args:
+        times: (T,) the run's frame times, seconds (the ``time`` column of ``joint_centers.csv``).
+        frames: (T,) the truth row of each run frame (the capture frame index); None to take the
+            truth row nearest in time to each run frame.
+        truth: from :func:`read_truth` (``times``, and ``path`` for the messages).
+        run: the run's name in the messages (its folder).
+
+    Returns:
+        (T,) int, the truth row of each run frame.
+
+    Raises:
+        TorchmocapError: naming the run and the truth file, when the truth has no row for a run
+            frame, when the two frame rates differ by more than :data:`RATE_TOLERANCE`, or when a
+            run frame's truth row lies more than :data:`TIME_TOLERANCE_FRAMES` frames from it in time.
+    """
+    src = truth.get("path", "the truth")
+    tt = np.asarray(truth["times"], dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64)
+    n_truth = len(tt)
+    if n_truth == 0:
+        raise TorchmocapError(f"{src}: the truth has no frames")
+    dt_truth = _median_step(tt)
+    desc = (f"the run ({len(t)} frames from {t[0]:.3f} s to {t[-1]:.3f} s) and the truth ({n_truth} frames "
+            f"from {tt[0]:.3f} s to {tt[-1]:.3f} s)") if len(t) and n_truth else ""
+    if frames is None:
+        if not np.isfinite(tt).all() or (np.diff(tt) <= 0).any():
+            raise TorchmocapError(f"{src}: the truth's times must be finite and increasing to be matched "
+                                  f"with {run} (no segment_poses.npz frames)")
+        i = np.clip(np.searchsorted(tt, t), 1, max(n_truth - 1, 1))
+        frames = np.where(np.abs(t - tt[i - 1]) <= np.abs(tt[np.minimum(i, n_truth - 1)] - t), i - 1, i)
+        frames = np.clip(frames, 0, n_truth - 1)
+    frames = np.asarray(frames, dtype=np.int64)
+    if len(frames) != len(t):
+        raise TorchmocapError(f"{run}: {len(t)} frame times but {len(frames)} frame indices")
+    if len(frames) and (frames.min() < 0 or frames.max() >= n_truth):
+        raise TorchmocapError(f"{src}: truth has {n_truth} frames but {run} uses frame {int(frames.max())}; "
+                              f"is it the truth of another capture? ({desc})")
+    # frame rates: the run's time per capture frame against the truth's
+    ok = (np.diff(frames) > 0) & np.isfinite(np.diff(t))
+    dt_run = float(np.median(np.diff(t)[ok] / np.diff(frames)[ok])) if ok.any() else float("nan")
+    if np.isfinite(dt_run) and np.isfinite(dt_truth) and abs(dt_run / dt_truth - 1) > RATE_TOLERANCE:
+        raise TorchmocapError(f"{src}: frame rate {1 / dt_truth:.4g} fps does not match {run}'s "
+                              f"{1 / dt_run:.4g} fps (more than {RATE_TOLERANCE:.0%} apart); is it the truth of "
+                              f"another capture? ({desc})")
+    tol = TIME_TOLERANCE_FRAMES * (dt_truth if np.isfinite(dt_truth) else (dt_run if np.isfinite(dt_run) else 0.004))
+    gap = np.abs(t - tt[frames])
+    gap = np.where(np.isfinite(gap), gap, 0.0)
+    if len(gap) and gap.max() > tol:
+        k = int(np.argmax(gap))
+        raise TorchmocapError(f"{src}: truth frame {int(frames[k])} is at {tt[frames[k]]:.4f} s but {run}'s frame "
+                              f"matched to it is at {t[k]:.4f} s (more than {TIME_TOLERANCE_FRAMES:g} frame apart); "
+                              f"the truth does not cover the run's times; is it the truth of another capture? "
+                              f"({desc})")
+    return frames
+
+
 def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray], truth: Mapping[str, Any],
-                    frames: np.ndarray | None = None) -> dict[str, Any]:
+                    frames: np.ndarray | None = None, times: np.ndarray | None = None,
+                    run: str = "the run") -> dict[str, Any]:
     """Compare a run's arrays with truth.
 
     Args:
         joint_centers: (T, J, 3) metres, NaN on untracked frames, in ``names.JOINTS`` order.
         angles: joint -> (T, 3) degrees.
         truth: from :func:`read_truth`.
-        frames: (T,) capture frame index of each run frame (indexes the truth rows).
+        frames: (T,) capture frame index of each run frame (indexes the truth rows); None for
+            0 .. T-1, or, with ``times``, the truth rows nearest in time.
+        times: (T,) the run's frame times in seconds; when given, :func:`check_frame_times`
+            checks them against the truth's (recommended: without them a truth of another
+            capture is compared row by row).
+        run: the run's name in error messages (its folder).
+
+    Raises:
+        TorchmocapError: the truth has no row for a run frame, or (with ``times``) its frame rate
+            or frame times do not match the run's (:func:`check_frame_times`).
 
     Returns:
         a JSON-able dict: ``per_joint`` (mean/RMS mm), ``mean_joint_error_mm``,
@@ -84,10 +174,13 @@ def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray],
         Markdown-ready ``table``.
     """
     T = joint_centers.shape[0]
-    frames = np.arange(T) if frames is None else np.asarray(frames)
     tj = truth["joints"]
+    if times is not None:
+        frames = check_frame_times(times, frames, truth, run)
+    frames = np.arange(T) if frames is None else np.asarray(frames)
     if frames.max() >= tj.shape[0]:
-        raise TorchmocapError(f"truth has {tj.shape[0]} frames but the run uses frame {int(frames.max())}")
+        raise TorchmocapError(f"{truth.get('path', 'truth')}: truth has {tj.shape[0]} frames but {run} uses "
+                              f"frame {int(frames.max())}")
     tj = tj[frames]
     idx = [names.JOINTS.index(j) for j in truth["joint_names"]]
     err = np.linalg.norm(joint_centers[:, idx] - tj, axis=-1) * 1000  # (T, J) mm
@@ -160,7 +253,7 @@ def cli_evaluate(run: str, truth: str, out: str | None = None) -> int:
         with np.load(poses) as z:
             frames = z["frames"] if "frames" in z else None
     tr = read_truth(truth)
-    ev = evaluate_arrays(jc, angles, tr, frames)
+    ev = evaluate_arrays(jc, angles, tr, frames, times=times, run=str(run_p))
     od = Path(out) if out else run_p / "evaluation"
     od.mkdir(parents=True, exist_ok=True)
     write_json(od / "evaluation.json", ev)

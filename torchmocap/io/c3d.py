@@ -298,16 +298,13 @@ def cli_angles(c3d_path: str, out_path: str) -> int:
     Writes ``frame,time,joint,flexion,adduction,rotation`` for the six lower-limb joints.
 
     Returns:
-        0 on success, 1 on a user error (printed as one line).
-    """
-    import sys
+        0 on success.
 
+    Raises:
+        TorchmocapError: bad input; :func:`torchmocap.cli.main` prints it as one line and exits 2.
+    """
     from .csv import write_angle_rows
 
-    try:
-        rows = angles_from_c3d(c3d_path)
-        write_angle_rows(out_path, rows)
-    except TorchmocapError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    rows = angles_from_c3d(c3d_path)
+    write_angle_rows(out_path, rows)
     return 0

@@ -49,7 +49,6 @@ from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
-import roma
 import torch
 
 from .. import names
@@ -185,6 +184,8 @@ def resample_motion(motion: Motion, fps: float) -> Motion:
     i0 = u.floor().long().clamp(0, T - 2)
     w = (u - i0.to(u)).to(R)
     R0, R1 = R[i0], R[i0 + 1]  # (n, S, 3, 3)
+    import roma  # here, not at the top: importing roma costs ~2 s (torch._dynamo), every CLI start paid it
+
     rel = roma.rotmat_to_rotvec(R0.transpose(-1, -2) @ R1)  # (n, S, 3)
     Rn = R0 @ roma.rotvec_to_rotmat(rel * w[:, None, None])
     tr = motion.root_translation
@@ -353,6 +354,8 @@ def _bvh_delta(src: _PosedBVH, drivers: Sequence[str]) -> np.ndarray:
         return src.rot[:, j] @ src.rrot[j].T  # (T, 3, 3) delta from the BVH rest
     x = np.stack([src.rest(d) for d in drivers])  # (N, 3)
     y = np.stack([src.at(d) for d in drivers], 1)  # (T, N, 3)
+    import roma
+
     Rt, _ = roma.rigid_points_registration(
         torch.from_numpy(x).expand(src.num_frames, -1, -1), torch.from_numpy(y))
     return Rt.numpy()
@@ -462,6 +465,8 @@ def retarget_bvh(
     W = _world_rotations(src, jmap, F[:, :3, :3].numpy(), H0, H)
     local = world_to_local(torch.from_numpy(W), F)
     # re-orthonormalise (numerical drift of the products)
+    import roma
+
     local = roma.special_procrustes(local)
     root, k = _root_path(mid, model.joints.detach().to("cpu", torch.float64).numpy(), theirs_leg)
     motion = Motion(name or path.stem, src_fps, local, torch.from_numpy(root), contact, {})

@@ -659,6 +659,8 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                              "(sensor_sigma, calib_rotation_deg, calib_translation_m, calib_focal_frac, "
                              "seg_blobs, seg_blob_radius, clothing_m, shadow)")
     parser.add_argument("--no-masks", action="store_true", help="do not write silhouettes/")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing, non-empty --out folder (deleted first, whole)")
     return parser
 
 
@@ -690,6 +692,9 @@ def cli_synth(args: argparse.Namespace | Sequence[str] | None = None) -> Path:
         raise ConfigError(f"--frames: expected at least 1, got {args.frames}")
     size = _parse_size(args.size)
     noise = NoiseOptions.parse(args.noise)
+    from ..utils import check_fresh_folder, fresh_folder
+
+    check_fresh_folder(args.out, getattr(args, "overwrite", False))  # refuse before any work
     if args.subject == "mannequin":
         model = mannequin()
     else:
@@ -717,6 +722,8 @@ def cli_synth(args: argparse.Namespace | Sequence[str] | None = None) -> Path:
                             units=getattr(args, "bvh_units", None))
     else:
         motion = get_motion(args.motion, args.frames, args.fps)
+    # emptied only now that every option is checked: an old capture is never mixed with the new one
+    fresh_folder(args.out, getattr(args, "overwrite", False))
     out = synthesize(args.out, model, motion, rig, seed=args.seed, noise=noise,
                      write_masks=not args.no_masks, progress=True)
     print(f"wrote {out} ({motion.num_frames} frames, {args.cameras} cameras, motion {motion.name}, subject {model.name})")
