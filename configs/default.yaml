@@ -97,6 +97,11 @@ track:
     joint_scale: 0.05
     joint_prior: 0.3
     warm_start: false
+quality:
+  iou_drop: 0.25
+  min_iou: 0.5
+  angle_margin_deg: 0.0
+  max_joint_speed: 15.0
 output:
   overlays: true
   overlay_frames: 3

@@ -141,6 +141,14 @@ def test_run_writes_every_file(run_folder, capture):
     assert np.abs(q - body.joints.numpy()).max() > 1e-4  # the refined joints, not the repository's
     assert set(rep["joint_mismatch_m"]) == set(names.JOINTS)
     assert len(rep["residual_rms_m"]) == T and all(np.isfinite(rep["residual_rms_m"]))
+    # frame_flags: the angle check flags exactly the frames whose angles.csv values leave the
+    # range of motion (in this tiny 4-camera run the left foot is tracked turned over in frames 3-5)
+    from torchmocap.quality import ANGLE_RANGES
+
+    out_of_range = {int(f) for k, j in enumerate(an) for i, (lo, hi) in enumerate(ANGLE_RANGES[j.split("_")[1]])
+                    for f in np.nonzero((ang[:, k, i] < lo) | (ang[:, k, i] > hi))[0]}
+    assert {f["frame"] for f in rep["frame_flags"] if f["check"] == "angle"} == out_of_range
+    assert all(set(f) == {"frame", "camera", "check", "reason"} for f in rep["frame_flags"])
     for c, v in rep["silhouette_iou_mean"].items():
         # measured 2026-12-19: 0.773-0.794 per camera (4 cameras at 320x240); 0.05 below that
         assert v is not None and 0.72 < v <= 1, (c, v)

@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .errors import ConfigError
+from .quality import QualityConfig
 from .track.options import TrackOptions
 
 
@@ -146,6 +147,7 @@ class RunConfig:
     hull: HullConfig = field(default_factory=HullConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
     track: TrackOptions = field(default_factory=TrackOptions)
+    quality: QualityConfig = field(default_factory=QualityConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
 

@@ -249,6 +249,19 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
              f"- body model: {rep['model'].get('name')} (stature {rep['model'].get('stature', float('nan')):.3f} m, "
              f"volume {rep['model'].get('volume', float('nan')) * 1000:.1f} L)",
              f"- device: {rep['device']}", ""]
+    flags = rep.get("frame_flags") or []
+    flagged = sorted({f["frame"] for f in flags})
+    lines += ["## Flagged frames", ""]
+    if flagged:
+        from .quality import summarize_flags
+
+        lines += [f"{summarize_flags(flags, len(t))} frames may be wrong; their values are in every export, "
+                  "judge them before use (docs/run_folder.md, `frame_flags`).", "",
+                  markdown_table([{"frame": f["frame"], "camera": f["camera"] or "", "check": f["check"],
+                                   "reason": f["reason"]} for f in flags[:200]]), ""]
+    else:
+        lines += [f"None of the {len(t)} frames is flagged (tracked, silhouettes matched in every camera, joint "
+                  "angles within the range of motion, no jumps).", ""]
     rows = [{"camera": c, "mean IoU": v if v is not None else float("nan")} for c, v in rep["silhouette_iou_mean"].items()]
     lines += ["## Silhouette IoU (tracked model vs observed mask)", "", markdown_table(rows, floatfmt="{:.3f}"), ""]
     if rep.get("joint_reprojection_px"):
@@ -320,6 +333,10 @@ def print_summary(result) -> None:
         for k in ("knee_flexion_error_deg", "knee_adduction_error_deg"):
             if k in ev:
                 print(f"  {k.replace('_', ' '):15s}: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}")
+    if "frame_flags" in rep:
+        from .quality import summarize_flags
+
+        print(f"  flagged frames : {summarize_flags(rep['frame_flags'], len(valid))}")
     if rep["warnings"]:
         print(f"  warnings       : {len(rep['warnings'])} (see report.json)")
     tim = rep.get("timings_s", {})

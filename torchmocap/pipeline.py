@@ -813,6 +813,11 @@ class Pipeline:
         reproj = self.joint_reprojection(jc, hulls, capture)
         warnings = (list(capture.warnings) + (refinement["warnings"] if refinement else []) + hulls.warnings
                     + list(res.warnings))
+        from .quality import frame_flags, summarize_flags
+
+        flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality)
+        if flags:
+            warnings.append(f"flagged frames: {summarize_flags(flags, len(indices))}; see frame_flags in report.json")
         self.timings["total"] = time.perf_counter() - t_all
         report = {
             "capture": str(capture_dir),
@@ -836,6 +841,7 @@ class Pipeline:
                                     for k, c in enumerate(capture.cameras)},
             **reproj,
             "warnings": warnings,
+            "frame_flags": flags,
             "timings_s": dict(self.timings),
             "device": str(self.device),
         }
