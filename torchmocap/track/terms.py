@@ -508,6 +508,15 @@ class LimitTerm(Term):
         return _add(acc, (JlW @ Jl, (JlW @ r[..., None])[..., 0], (self.weights * r * r).sum(-1)))
 
 
+def _dense_setup(poses, points, labels, pairs, joint_weights, centroids):
+    """The dense references' pairs (J, 2), J, joint weights (J,) and posed centroids (B, S, 3)."""
+    if centroids is None:
+        centroids = segment_centroids(points, labels, poses.shape[1])
+    pairs = pairs_tensor(pairs, poses.device)
+    J = pairs.shape[0]
+    return pairs, J, joint_weight_vector(1.0, joint_weights, J, poses), posed_centroids(poses, centroids)
+
+
 def residuals(
     delta: torch.Tensor,
     poses: torch.Tensor,
@@ -539,13 +548,7 @@ def residuals(
     Returns:
         (B, 3P + 3J) residuals, point residuals first (pair-major, xyz minor).
     """
-    S = poses.shape[1]
-    if centroids is None:
-        centroids = segment_centroids(points, labels, S)
-    pairs = pairs_tensor(pairs, poses.device)
-    J = pairs.shape[0]
-    jw = joint_weight_vector(1.0, joint_weights, J, poses)
-    centers = posed_centroids(poses, centroids)
+    pairs, J, jw, centers = _dense_setup(poses, points, labels, pairs, joint_weights, centroids)
     new = apply_increment(poses, delta, centers)
     B = poses.shape[0]
     posed = transform_points(new, points, labels)
@@ -575,12 +578,7 @@ def jacobian(
         (B, 3P + 3J, 6S) Jacobian.
     """
     B, S = poses.shape[:2]
-    if centroids is None:
-        centroids = segment_centroids(points, labels, S)
-    pairs = pairs_tensor(pairs, poses.device)
-    J = pairs.shape[0]
-    jw = joint_weight_vector(1.0, joint_weights, J, poses)
-    centers = posed_centroids(poses, centroids)
+    pairs, J, jw, centers = _dense_setup(poses, points, labels, pairs, joint_weights, centroids)
     posed = transform_points(poses, points, labels)
     y = gather_rows(posed, corr.src)
     seg = labels.index_select(0, corr.src.reshape(-1)).reshape(corr.src.shape)  # (B, P)
