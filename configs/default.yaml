@@ -8,6 +8,10 @@ threads: 1
 start: 0
 stop: null
 seed: 0
+capture:
+  cameras: null
+  camera_names: {}
+  aspect: letterbox
 calibration:
   refine: none
   refine_frames: 20

@@ -511,3 +511,45 @@ def test_rig_setter_takes_refined_cameras_and_refuses_others(tmp_path):
         cap.rig = turned.select([1, 0])
     with pytest.raises(CaptureError, match="image sizes"):
         cap.rig = turned.with_sizes(torch.tensor([[32, 24], [32, 24]]))
+
+
+def test_camera_names_map_calibration_names_onto_the_media(tmp_path):
+    """`capture.camera_names`: a calibration naming its cameras otherwise than the videos
+    (`cam01` against `Camera_1.avi`) is refused, and opens with the map, each camera keeping its
+    own calibration."""
+    video_capture(tmp_path, names=("Camera_1", "Camera_2", "Camera_3"), T=3)
+    calib = write_rig(tmp_path, ["cam01", "cam02", "cam03"], [(W, H)] * 3)
+    with pytest.raises(TorchmocapError, match="Camera_1"):
+        Capture.open(tmp_path)
+    names = {"cam01": "Camera_1", "cam02": "Camera_2", "cam03": "Camera_3"}
+    cap = Capture.open(tmp_path, camera_names=names)
+    assert cap.cameras == ["Camera_1", "Camera_2", "Camera_3"]
+    for k in range(3):
+        assert torch.allclose(cap.rig.R[k], calib.R[k].to(cap.rig.dtype)) and torch.allclose(cap.rig.t[k], calib.t[k].to(cap.rig.dtype))
+    # through the run config, with a subset of the cameras in another order
+    from torchmocap.config import load_config
+    from torchmocap.pipeline import Pipeline
+
+    cfg = load_config(None, [f"capture.camera_names.{a}={b}" for a, b in names.items()] + ["capture.cameras=[Camera_3,Camera_1]"])
+    cap = Pipeline(cfg, progress=False).open_capture(tmp_path)
+    assert cap.cameras == ["Camera_3", "Camera_1"]
+    assert torch.allclose(cap.rig.t[0], calib.t[2].to(cap.rig.dtype))
+    # a map that names no calibrated camera, or gives two cameras one name, names the file
+    with pytest.raises(TorchmocapError, match=r"calibration.toml.*\['side'\]"):
+        Capture.open(tmp_path, camera_names={"side": "Camera_1"})
+    with pytest.raises(TorchmocapError, match="two cameras one name"):
+        Capture.open(tmp_path, camera_names={"cam01": "cam02"})
+
+
+def test_aspect_rule_from_the_config(tmp_path):
+    """`capture.aspect` reaches the size reconciliation: media of another aspect ratio than the
+    calibration are letterboxed by default and refused with `capture.aspect=error`."""
+    from torchmocap.config import load_config
+    from torchmocap.pipeline import Pipeline
+
+    image_capture(tmp_path, names=("cam01", "cam02"), T=2)
+    write_rig(tmp_path, ["cam01", "cam02"], [(2 * W, H)] * 2)  # calibrated for twice the width
+    cap = Pipeline(load_config(), progress=False).open_capture(tmp_path)
+    assert any("capture.aspect=crop or stretch" in w for w in cap.warnings)
+    with pytest.raises(TorchmocapError, match="another aspect ratio"):
+        Pipeline(load_config(None, ["capture.aspect=error"]), progress=False).open_capture(tmp_path)

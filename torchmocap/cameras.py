@@ -190,6 +190,22 @@ class CameraRig:
             self.sizes[it], dict(self.meta),
         )
 
+    def renamed(self, names: dict[str, str], source: str = "the calibration") -> "CameraRig":
+        """A copy whose cameras ``old`` are called ``names[old]`` (the others keep their names).
+
+        Raises:
+            CalibrationError: a key names no camera of the rig, or two cameras would share a name.
+        """
+        from .errors import CalibrationError
+
+        unknown = [k for k in names if k not in self.names]
+        if unknown:
+            raise CalibrationError(f"{source}: capture.camera_names renames {unknown}, but its cameras are {self.names}")
+        new = [str(names.get(n, n)) for n in self.names]
+        if len(set(new)) != len(new):
+            raise CalibrationError(f"{source}: capture.camera_names {dict(names)} gives two cameras one name: {new}")
+        return CameraRig(new, self.K, self.R, self.t, self.dist, self.sizes, dict(self.meta))
+
     def with_sizes(self, sizes: torch.Tensor | Sequence[Sequence[int]]) -> "CameraRig":
         """A copy whose intrinsics are scaled to new image sizes (C, 2) as (width, height).
 

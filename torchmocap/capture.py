@@ -133,6 +133,7 @@ class Capture:
         verify: bool = True,
         num_workers: int | None = None,
         aspect: str = "letterbox",
+        camera_names: dict[str, str] | None = None,
     ) -> "Capture":
         """Open a capture folder (layout in the module docstring).
 
@@ -149,6 +150,8 @@ class Capture:
             aspect: how a video whose aspect ratio differs from its calibration was made,
                 passed to :func:`torchmocap.calibration.match_media` (``"letterbox"``, ``"crop"``,
                 ``"stretch"`` or ``"error"``).
+            camera_names: calibration camera name -> media name, for a calibration whose cameras
+                are named otherwise than the videos or image folders (``{"cam01": "Camera_1"}``).
 
         Returns:
             the capture; its ``warnings`` list what was trimmed or assumed.
@@ -182,6 +185,8 @@ class Capture:
         else:
             calibration_path = Path(calibration) if calibration is not None else find_calibration(folder)
             rig, source = read_calibration(calibration_path), str(calibration_path)
+        if camera_names:
+            rig = rig.renamed(camera_names, source)
         if cameras is not None:
             missing = [c for c in cameras if c not in set(rig.names)]
             if missing:

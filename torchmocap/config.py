@@ -21,6 +21,19 @@ from .track.options import TrackOptions
 
 
 @dataclass
+class CaptureConfig:
+    cameras: Optional[list[str]] = None
+    """The cameras to use, by media name, in this order (None: every camera of the capture)."""
+    camera_names: dict[str, str] = field(default_factory=dict)
+    """Calibration camera name -> media name, for a calibration whose cameras are named otherwise
+    than the videos or image folders, e.g. ``capture.camera_names.cam01=Camera_1``."""
+    aspect: str = "letterbox"
+    """How a video whose aspect ratio differs from its calibration was made: letterbox (scaled
+    and padded, as ffmpeg's force_original_aspect_ratio does), crop, stretch, or error
+    (docs/calibration.md)."""
+
+
+@dataclass
 class SilhouetteConfig:
     method: str = "auto"
     """auto | masks | plate | median | mediapipe. auto: the capture's silhouettes/ if present, else
@@ -142,6 +155,7 @@ class RunConfig:
     stop: Optional[int] = None
     """One past the last frame (None: all)."""
     seed: int = 0
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     silhouettes: SilhouetteConfig = field(default_factory=SilhouetteConfig)
     hull: HullConfig = field(default_factory=HullConfig)
@@ -274,11 +288,14 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
 
 def validate(cfg: RunConfig) -> None:
     """Check values that types alone cannot (choices and ranges)."""
+    from .calibration.media import ASPECT_RULES
+
     choices = {
         "device": (cfg.device.split(":")[0], ("cpu", "cuda")),
         "dtype": (cfg.dtype, ("float32", "float64")),
         "silhouettes.method": (cfg.silhouettes.method, ("auto", "masks", "plate", "median", "mediapipe")),
         "calibration.refine": (cfg.calibration.refine, ("none", "landmarks")),
+        "capture.aspect": (cfg.capture.aspect, ASPECT_RULES),
     }
     for key, (val, ok) in choices.items():
         if val not in ok:

@@ -172,7 +172,8 @@ class Pipeline:
         from .capture import Capture
 
         t0 = time.perf_counter()
-        cap = Capture.open(folder)
+        c = self.config.capture
+        cap = Capture.open(folder, cameras=c.cameras, camera_names=dict(c.camera_names) or None, aspect=c.aspect)
         self._tic("capture", t0)
         return cap
 

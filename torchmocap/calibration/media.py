@@ -147,7 +147,7 @@ def match_media(
                 "(a rotated video, or a size given as (height, width))"
             )
         elif same_aspect((w0, h0), (w1, h1)) or aspect == "stretch":
-            what = "same aspect ratio" if same_aspect((w0, h0), (w1, h1)) else "aspect differs; stretched (aspect='stretch')"
+            what = "same aspect ratio" if same_aspect((w0, h0), (w1, h1)) else "aspect differs; stretched (capture.aspect=stretch)"
             warnings.append(f"{where}: calibrated for {w0}x{h0}, media is {w1}x{h1} ({what}): intrinsics scaled")
             scaled_sizes.append((w1, h1))
         elif aspect == "error":
@@ -178,7 +178,7 @@ def match_media(
             warnings.append(
                 f"{where}: calibrated for {w0}x{h0}, media is {w1}x{h1} (another aspect ratio): taken as "
                 f"letterboxed (uniform scale {s:.5f}, centred, padding {w1 - s * w0:.1f} px in x and "
-                f"{h1 - s * h0:.1f} px in y in all); pass aspect='crop' or 'stretch' if the video was made otherwise"
+                f"{h1 - s * h0:.1f} px in y in all); set capture.aspect=crop or stretch (Capture.open(aspect=...)) if the video was made otherwise"
             )
         else:  # crop
             K[c] = crop_intrinsics(K[c], (w0, h0), (w1, h1))
