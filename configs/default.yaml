@@ -106,6 +106,7 @@ quality:
   min_iou: 0.5
   angle_margin_deg: 0.0
   max_joint_speed: 15.0
+  min_matched_fraction: 0.5
 output:
   overlays: true
   overlay_frames: 3

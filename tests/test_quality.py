@@ -120,3 +120,47 @@ def test_a_covered_camera_is_named_in_the_frames_it_was_covered(dark_camera_run)
     # the camera's other frames
     cam = np.asarray(rep["silhouette_iou"]["cam02"], dtype=float)
     assert cam[[2, 3]].max() < 0.3 < cam[[0, 1, 4, 5]].min()
+
+
+def test_a_run_whose_masks_match_nothing_fails_with_what_to_do(tmp_path, capsys):
+    """Masks that do not show the person (here: each camera's mask a random box in 5 of 6 frames)
+    give a hull the model cannot match; the run refuses (exit 2, one line naming the method and
+    what to check) instead of writing a wrong result, and quality.min_matched_fraction=0 writes it
+    anyway, with every bad frame flagged."""
+    import cv2
+
+    from torchmocap.body import load_repository
+    from torchmocap.cameras import ring_rig
+    from torchmocap.cli import main
+    from torchmocap.synthetic.motions import get_motion
+    from torchmocap.synthetic.synth import subject_with_own_chain, synthesize
+    from torchmocap.utils import torch_threads
+
+    cap = tmp_path / "capture"
+    subject = subject_with_own_chain(load_repository().model(0).double(), 0.01)
+    with torch_threads(1):
+        synthesize(cap, subject, get_motion("gait", 6, 30), ring_rig(4, size=(320, 240)), write_masks=True)
+    g = np.random.default_rng(0)
+    for cam in sorted((cap / "silhouettes").iterdir()):
+        for f in sorted(cam.iterdir())[1:]:
+            m = np.zeros((240, 320), np.uint8)
+            x, y = g.integers(0, 200), g.integers(0, 120)
+            m[y:y + 100, x:x + 60] = 255
+            cv2.imwrite(str(f), m)
+    fast = ["hull.voxel_size=0.02", "output.overlays=false", "body.num_points=1500", "track.solve.iterations=8",
+            "track.first_frame.iterations=20"]
+    with torch_threads(1):
+        rc = main(["run", "--capture", str(cap), "--out", str(tmp_path / "run"), *fast])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]  # (progress bars aside)
+    assert rc == 2 and len(err) == 1 and err[0].startswith("torchmocap run: error: "), err
+    assert "frames were tracked with the model matching the masks" in err[0]
+    assert "silhouettes.method=masks" in err[0] and "check the silhouettes/ masks" in err[0]
+    assert not (tmp_path / "run").exists()
+    with torch_threads(1):
+        assert main(["run", "--capture", str(cap), "--out", str(tmp_path / "run"), *fast,
+                     "quality.min_matched_fraction=0"]) == 0
+    import json
+
+    rep = json.loads((tmp_path / "run" / "report.json").read_text())
+    bad = {f["frame"] for f in rep["frame_flags"] if f["check"] in ("not_tracked", "iou_all")}
+    assert bad >= {1, 2, 3, 4, 5} - {f for f, v in zip(rep["frames"], rep["valid"]) if not v} and len(bad) >= 4, rep["frame_flags"]

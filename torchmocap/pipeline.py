@@ -723,6 +723,33 @@ class Pipeline:
             "joint_reprojection_px_per_joint": {j: float(per_joint[k]) for k, j in enumerate(LANDMARK_JOINTS)},
         }
 
+    def _refuse_unmatched(self, flags, T: int, iou: np.ndarray, capture) -> None:
+        """Fail when too few frames were tracked with the model matching the masks
+        (``quality.min_matched_fraction``): say what to install or set instead of writing garbage."""
+        from .quality import matched_fraction
+
+        q = self.config.quality
+        frac = matched_fraction(flags, T)
+        if q.min_matched_fraction <= 0 or frac >= q.min_matched_fraction:
+            return
+        method = self.silhouette_method(capture)
+        with np.errstate(all="ignore"):
+            mean_iou = ", ".join(f"{c} {np.nanmean(iou[:, k]):.2f}" for k, c in enumerate(capture.cameras)
+                                 if np.isfinite(iou[:, k]).any())
+        hint = {
+            "median": ("the capture has no background/ plates, so the masks came from a temporal-median "
+                       "background, which fails when the subject stays in place or others move; install the "
+                       "learned segmenter (pip install -e \".[mediapipe]\", see the README) and set "
+                       "silhouettes.method=mediapipe, or add background/ plates or silhouettes/ masks"),
+            "plate": "check the background/ plates (taken with the same camera settings, nobody in view)",
+            "masks": "check the silhouettes/ masks (non-zero = the person)",
+            "mediapipe": "check the masks in report.md's IoU plot and the calibration (torchmocap calib show)",
+        }.get(method, "check the silhouettes and the calibration")
+        raise TorchmocapError(
+            f"{capture.folder}: only {100 * frac:.0f}% of the {T} frames were tracked with the model matching the "
+            f"masks (silhouette IoU per camera {mean_iou or 'none'}; silhouettes.method={method}): the result "
+            f"would be wrong; {hint}. quality.min_matched_fraction=0 writes such a run anyway")
+
     # ------------------------------------------------------------------ the whole run
     def run(self, capture_dir: str | Path, out: str | Path | None = None, overwrite: bool = False,
             truth: str | Path | None = None) -> RunResult:
@@ -819,6 +846,7 @@ class Pipeline:
         flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality)
         if flags:
             warnings.append(f"flagged frames: {summarize_flags(flags, len(indices))}; see frame_flags in report.json")
+        self._refuse_unmatched(flags, len(indices), iou, capture)
         self.timings["total"] = time.perf_counter() - t_all
         report = {
             "capture": str(capture_dir),

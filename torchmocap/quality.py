@@ -32,7 +32,7 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["QualityConfig", "ANGLE_RANGES", "frame_flags", "summarize_flags"]
+__all__ = ["QualityConfig", "ANGLE_RANGES", "frame_flags", "summarize_flags", "matched_fraction"]
 
 #: Generous ranges of motion (degrees) of the lower-limb angles (flexion, adduction, rotation) in
 #: the conventions of :mod:`torchmocap.kinematics` (Plug-in Gait signs): the normal ranges
@@ -61,8 +61,15 @@ class QualityConfig:
     max_joint_speed: float = 15.0
     """A joint centre moving faster than this (m/s) between two tracked frames flags the later one
     (a throwing hand reaches about 10 m/s)."""
+    min_matched_fraction: float = 0.5
+    """The run fails (one line: what to install or set) when fewer than this fraction of the frames
+    were tracked with the model matching the masks (not ``not_tracked``, not ``iou_all``): the
+    silhouettes are unusable and the result would be garbage. 0: write such a run anyway."""
 
     def __post_init__(self) -> None:
+        if not 0 <= self.min_matched_fraction <= 1:
+            raise ConfigError(f"config key 'quality.min_matched_fraction': expected a value in [0, 1], "
+                              f"got {self.min_matched_fraction}")
         for key in ("iou_drop", "min_iou", "max_joint_speed"):
             v = getattr(self, key)
             if not v >= 0:
@@ -167,4 +174,12 @@ def summarize_flags(flags: list[dict[str, Any]], num_frames: int) -> str:
             key = "angle " + " ".join(f["reason"].split()[:2])  # e.g. "angle left_ankle adduction"
         kinds.setdefault(key, set()).add(f["frame"])
     top = sorted(kinds.items(), key=lambda kv: (-len(kv[1]), kv[0]))
-    return f"{len(frames)}/{num_frames} (" + "; ".join(f"{k}: {len(v)}" for k, v in top) + ")"
+    more = f"; {len(top) - 4} more" if len(top) > 4 else ""
+    return f"{len(frames)}/{num_frames} (" + "; ".join(f"{k}: {len(v)}" for k, v in top[:4]) + more + ")"
+
+
+def matched_fraction(flags: list[dict[str, Any]], num_frames: int) -> float:
+    """The fraction of the frames tracked with the model matching the masks (no ``not_tracked``
+    or ``iou_all`` flag)."""
+    bad = {f["frame"] for f in flags if f["check"] in ("not_tracked", "iou_all")}
+    return 1.0 - len(bad) / max(num_frames, 1)
