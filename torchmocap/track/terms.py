@@ -366,6 +366,7 @@ class AnchorTerm(Term):
         self.anchors, self.weights = anchors, weights
         self.y2 = torch.cat([anchors, anchors], 1)  # (B, 2J, 3)
         self.w2 = torch.cat([weights, weights], 1)
+        self.w6 = self.w2.repeat_interleave(3, dim=1)  # (B, 6J): one weight per residual row
 
     def setup(self, m: PosedModel) -> None:
         self.m = m
@@ -380,8 +381,8 @@ class AnchorTerm(Term):
         B, J = Y.shape[0], m.J
         pred = m.predictions(Y)
         Ja = m.joint_jacobian(Y[:, :, m.s_u].transpose(1, 2), self.arow, None)  # (B, 6J, 6S)
-        r = (pred - torch.cat([self.anchors, self.anchors], 1)).reshape(B, 6 * J, 1)
-        w = torch.cat([self.weights, self.weights], 1).repeat_interleave(3, dim=1)  # (B, 6J)
+        r = (pred - self.y2).reshape(B, 6 * J, 1)
+        w = self.w6
         JaW = (Ja * w[..., None]).transpose(1, 2)
         return _add(acc, (JaW @ Ja, (JaW @ r)[..., 0], (w * r[..., 0] * r[..., 0]).sum(-1)))
 
