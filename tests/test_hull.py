@@ -284,18 +284,19 @@ def test_coarse_to_fine_equals_dense(rig, case):
         masks = torch.stack([_blobs(8, H, W, s) for s in range(2)])
         cv = torch.ones(2, 8, dtype=torch.bool)
         cv[1, 4] = False
-        runs = [dict(min_views=2), dict(min_views=5, levels=3), dict(min_views=1, levels=6)]
+        runs = [dict(min_views=2), dict(min_views=5, levels=3), dict(min_views=1, levels=6),
+                dict(min_views=2, max_background=1), dict(min_views=3, max_background=2, levels=4)]
     elif case == "distorted_blobs":
         r = _distorted_rig()
         grid = VoxelGrid((-1.0, -1.0, 0.0), 0.04, (50, 50, 53))
         masks = torch.stack([_blobs(8, H, W, s, thresh=0.45) for s in range(2, 4)])
         runs = [dict(min_views=2), dict(min_views=3, levels=4), dict(min_views=2, distortion_margin_px=1.0),
-                dict(min_views=2, levels=5)]
+                dict(min_views=2, levels=5), dict(min_views=2, max_background=1)]
     elif case == "cameras_inside_grid":
         r = rig
         grid = VoxelGrid((-3.5, -3.5, 0.0), 0.09, (78, 78, 30))  # cameras inside: behind / straddling cells
         masks = _blobs(8, H, W, 7, thresh=0.4)[None]
-        runs = [dict(min_views=1), dict(min_views=3)]
+        runs = [dict(min_views=1), dict(min_views=3), dict(min_views=3, max_background=1)]
     else:
         r = rig
         shape = Sphere((0.05, 0.0, 1.0), 0.3)
@@ -304,10 +305,10 @@ def test_coarse_to_fine_equals_dense(rig, case):
         runs = [dict(levels=L) for L in (1, 2, 3, 4, 7)]
     dense_of = {}
     for kw in runs:
-        mv = kw.get("min_views", 2)
-        if mv not in dense_of:
-            dense_of[mv] = carve_dense(masks, r, grid, min_views=mv, camera_valid=cv)
-        dense = dense_of[mv]
+        key = (kw.get("min_views", 2), kw.get("max_background", 0))
+        if key not in dense_of:
+            dense_of[key] = carve_dense(masks, r, grid, min_views=key[0], camera_valid=cv, max_background=key[1])
+        dense = dense_of[key]
         c2f = carve_coarse_to_fine(masks, r, grid, camera_valid=cv, **kw)
         n_diff = int((dense.occupancy != c2f.occupancy).sum())
         assert n_diff == 0, f"{case} {kw}: {n_diff} voxels differ"
@@ -323,11 +324,43 @@ def test_dense_matches_plain_loop_reference():
     masks = torch.stack([_blobs(8, H, W, s, thresh=0.4) for s in (11, 12)])
     cv = torch.ones(2, 8, dtype=torch.bool)
     cv[0, 1] = False
-    for mv in (1, 3):
-        ref = carve_reference(masks, r, grid, min_views=mv, camera_valid=cv)
-        dense = carve_dense(masks, r, grid, min_views=mv, camera_valid=cv, chunk_voxels=5000)
+    for mv, mb in ((1, 0), (3, 0), (3, 1), (2, 2)):
+        ref = carve_reference(masks, r, grid, min_views=mv, camera_valid=cv, max_background=mb)
+        dense = carve_dense(masks, r, grid, min_views=mv, camera_valid=cv, chunk_voxels=5000, max_background=mb)
         assert int((ref != dense.occupancy).sum()) == 0
         assert 0 < int(ref.sum()) < ref.numel()
+
+
+def test_k_of_n_carve_tolerates_one_wrong_camera(rig):
+    """A hole in one camera's mask: the strict carve loses the voxels behind it, the k-of-n carve
+    (max_background=1) keeps them; where two cameras wrongly say background it still carves."""
+    shape = Sphere((0.0, 0.0, 1.0), 0.3)
+    grid = _grid_around(shape, 0.02)
+    masks = render(rig, shape)  # (1, 8, H, W)
+    centre = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    ijk = ((centre - torch.tensor(grid.bounds_min, dtype=torch.float64)) / grid.voxel_size).floor().long()[0]
+    uv, _ = rig.project(centre)  # (8, 1, 2)
+    holed = masks.clone()
+    for c in (0,):  # a 10 px hole around the centre's pixel in camera 0
+        u, v = (int(round(float(x))) for x in uv[c, 0])
+        holed[0, c, v - 10:v + 11, u - 10:u + 11] = False
+    strict = carve_dense(holed, rig, grid)
+    k_of_n = carve_dense(holed, rig, grid, max_background=1)
+    i, j, k = ijk.tolist()
+    assert not bool(strict.occupancy[0, i, j, k])  # the hole carves the centre away
+    assert bool(k_of_n.occupancy[0, i, j, k])  # one wrong camera does not
+    # every voxel the clean strict carve keeps, the k-of-n carve of the holed masks keeps too
+    clean = carve_dense(masks, rig, grid)
+    assert bool((k_of_n.occupancy | ~clean.occupancy).all())
+    # two cameras with the hole: carved again
+    two = holed.clone()
+    u, v = (int(round(float(x))) for x in uv[3, 0])
+    two[0, 3, v - 10:v + 11, u - 10:u + 11] = False
+    assert not bool(carve_dense(two, rig, grid, max_background=1).occupancy[0, i, j, k])
+    assert not bool(carve_coarse_to_fine(two, rig, grid, max_background=1).occupancy[0, i, j, k])
+    assert bool(carve_coarse_to_fine(holed, rig, grid, max_background=1).occupancy[0, i, j, k])
+    with pytest.raises(ConfigError, match="max_background"):
+        carve_dense(masks, rig, grid, max_background=-1)
 
 
 # ------------------------------------------------------------------------------------------ bad input

@@ -89,18 +89,22 @@ def _nearest(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, rig: CameraR
     return pix, inview
 
 
-def _rule(fg: torch.Tensor, seen: torch.Tensor, min_views: int) -> torch.Tensor:
+def _rule(fg: torch.Tensor, seen: torch.Tensor, min_views: int, max_background: int = 0) -> torch.Tensor:
     """The keep rule on (..., N, C) foreground / seen flags (``fg`` implies ``seen``) -> (..., N).
 
-    No camera says background iff as many cameras see the centre as call it foreground.
+    At most ``max_background`` cameras say background iff the cameras that see the centre outnumber
+    those that call it foreground by at most that many.
     """
     n_fg = fg.view(torch.uint8).sum(-1, dtype=torch.int32)
     n_seen = seen.view(torch.uint8).sum(-1, dtype=torch.int32)
-    return (n_seen == n_fg) & (n_fg >= min_views)
+    if max_background == 0:
+        return (n_seen == n_fg) & (n_fg >= min_views)
+    return (n_seen - n_fg <= max_background) & (n_fg >= min_views)
 
 
 def _centre_verdict(tab: _Tables, ijk: torch.Tensor, pc: torch.Tensor, pb: torch.Tensor, flat: torch.Tensor,
-                    rig: CameraRig, camera_valid: torch.Tensor, W: int, min_views: int) -> torch.Tensor:
+                    rig: CameraRig, camera_valid: torch.Tensor, W: int, min_views: int,
+                    max_background: int = 0) -> torch.Tensor:
     """Keep flags (P,) of the voxel centres ``ijk[pc]`` in frames ``pb``: the finest-level test.
 
     The same computation as :func:`carve_dense`, done once per distinct voxel ``ijk`` (N, 3);
@@ -118,7 +122,7 @@ def _centre_verdict(tab: _Tables, ijk: torch.Tensor, pc: torch.Tensor, pb: torch
     seen = inview & camera_valid.index_select(0, pb)  # (P, C)
     off = (pb.to(idt).unsqueeze(1) * C + torch.arange(C, device=ijk.device, dtype=idt)) * HW
     fg = flat.index_select(0, (pix + off).view(-1)).view(pix.shape) & seen
-    return _rule(fg, seen, min_views)
+    return _rule(fg, seen, min_views, max_background)
 
 
 class _OneCam(NamedTuple):
@@ -131,7 +135,7 @@ class _OneCam(NamedTuple):
 
 def _children_verdict(tab: _Tables, pijk: torch.Tensor, pb: torch.Tensor, need: torch.Tensor, n_fg: torch.Tensor,
                       flat: torch.Tensor, rig: CameraRig, camera_valid: torch.Tensor, W: int, min_views: int,
-                      dims: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                      dims: torch.Tensor, max_background: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The finest-level test of the (up to) 8 voxels of mixed 2-cells, only against undecided cameras.
 
     ``pijk`` (P, 3) are the 2-cells of the (cell, frame) pairs, ``pb`` (P,) their frames, ``need``
@@ -177,7 +181,7 @@ def _children_verdict(tab: _Tables, pijk: torch.Tensor, pb: torch.Tensor, need: 
         fg = flat.index_select(0, (f.to(idt) * C + c) * HW + pix[:, 0]) & seen
         n_fg.index_add_(0, e, fg.to(torch.int32))
         n_bg.index_add_(0, e, (seen & ~fg).to(torch.int32))
-    return child, cb, inside & (n_bg == 0) & (n_fg >= min_views)
+    return child, cb, inside & (n_bg <= max_background) & (n_fg >= min_views)
 
 
 # ---------------------------------------------------------------------------------------- summed-area tables
@@ -280,7 +284,7 @@ class _Setup:
         grid: the voxel grid (X, Y, Z).
         rig: the C cameras.
         camera_valid: (B, C) bool.
-        min_views: see the module rule of :mod:`torchmocap.hull`.
+        min_views, max_background: see the module rule of :mod:`torchmocap.hull`.
         tab: the per-axis camera-coordinate tables of the grid's voxel centres.
         flat: the masks as (B * C * H * W,) bool.
         sat: the masks' summed-area tables (B * C * (H+1) * (W+1),) int32.
@@ -326,10 +330,11 @@ class _Setup:
     gw: torch.Tensor | None = None
     gh: torch.Tensor | None = None
     warnings: list[str] = field(default_factory=list)
+    max_background: int = 0
 
 
 def _setup(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, camera_valid: torch.Tensor, min_views: int,
-           distortion_margin_px: float, distortion_guard: float) -> _Setup:
+           distortion_margin_px: float, distortion_guard: float, max_background: int = 0) -> _Setup:
     """The camera, projection and summed-area tables of a coarse-to-fine carve of checked inputs.
 
     Args:
@@ -340,6 +345,7 @@ def _setup(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, camera_valid: t
         min_views: see the module rule of :mod:`torchmocap.hull`.
         distortion_margin_px: target pad of the distorted footprint, pixels.
         distortion_guard: the guard region's border, as a fraction of the image size.
+        max_background: see the module rule of :mod:`torchmocap.hull`.
 
     Returns:
         the carve's :class:`_Setup`.
@@ -354,7 +360,7 @@ def _setup(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, camera_valid: t
     st = _Setup(grid, rig, camera_valid, min_views, _tables(grid, rig), masks.reshape(-1), sat, W, W + 1,
                 torch.tensor([X, Y, Z], device=dev), rig.R.abs(), (rig.sizes[:, 0] - 1).to(torch.int32),
                 (rig.sizes[:, 1] - 1).to(torch.int32), idx_dtype, frame_off, bool(camera_valid.all()),
-                _distorted(rig), 0.05 if rig.dtype == torch.float32 else 1e-6)
+                _distorted(rig), 0.05 if rig.dtype == torch.float32 else 1e-6, max_background=max_background)
     if st.distorted:
         st.margin_px = distortion_margin_px
         st.cam_dist = (rig.dist != 0).any(-1)  # (C,)
@@ -435,7 +441,7 @@ def _carve_levels(st: _Setup, kept: _Kept, L: int) -> None:
             break
         if s == 1:
             keep = _centre_verdict(st.tab, ijk, pc, pb, st.flat, st.rig, st.camera_valid, st.W,
-                                   st.min_views)  # a one-level carve
+                                   st.min_views, st.max_background)  # a one-level carve
             kept.fill(pb[keep], ijk.index_select(0, pc[keep]), 1)
             break
         determined, behind, rect = _footprints(st, ijk, s)
@@ -443,11 +449,13 @@ def _carve_levels(st: _Setup, kept: _Kept, L: int) -> None:
         if bool(full.any()):
             kept.fill(pb[full], ijk.index_select(0, pc[full]), s)
         mixed = ~(empty | full)
-        if s == 2:  # a camera all foreground or all unknown on the cell is so for each of its voxels
+        if s == 2:  # a camera all foreground or all unknown on the cell is so for each of its voxels;
+            # an all-background camera stays needed (it is a veto only above max_background)
             need = ((det_in & ~all_fg) | undet)[mixed]
             n_fg = all_fg.view(torch.uint8).sum(-1, dtype=torch.int32)[mixed]
             child, cb, keep = _children_verdict(st.tab, ijk.index_select(0, pc[mixed]), pb[mixed], need, n_fg,
-                                                st.flat, st.rig, st.camera_valid, st.W, st.min_views, st.dims)
+                                                st.flat, st.rig, st.camera_valid, st.W, st.min_views, st.dims,
+                                                st.max_background)
             kept.fill(cb[keep], child[keep], 1)
             break
         ijk, pc, pb = _split_mixed(ijk, pc[mixed], pb[mixed], s, st.dims)
@@ -591,8 +599,14 @@ def _cell_verdicts(st: _Setup, determined: torch.Tensor, behind: torch.Tensor, r
     all_fg = inside_all & ~any_bg
     poss_bg = (det_in & any_bg) | undet
     poss_fg = (det_in & any_fg) | undet
-    empty = all_bg.any(-1) | (poss_fg.view(torch.uint8).sum(-1, dtype=torch.int32) < min_views)  # (P,)
-    full = ~poss_bg.any(-1) & (all_fg.view(torch.uint8).sum(-1, dtype=torch.int32) >= min_views) & ~empty
+    count = lambda t: t.view(torch.uint8).sum(-1, dtype=torch.int32)  # noqa: E731
+    mb = st.max_background
+    if mb == 0:
+        empty = all_bg.any(-1) | (count(poss_fg) < min_views)  # (P,)
+        full = ~poss_bg.any(-1) & (count(all_fg) >= min_views) & ~empty
+    else:  # every centre has more than mb background verdicts / at most mb and min_views foreground ones
+        empty = (count(all_bg) > mb) | (count(poss_fg) < min_views)
+        full = (count(poss_bg) <= mb) & (count(all_fg) >= min_views) & ~empty
     return det_in, undet, all_fg, empty, full
 
 

@@ -16,9 +16,12 @@ The carving rule (dense and coarse-to-fine, identical at the finest level):
       ``sizes[c]`` image, or ``camera_valid[b, c]`` is False (no data for that camera in that frame);
     - *foreground* if the mask is set at the nearest pixel, *background* otherwise.
 
-    The voxel is **kept** iff no camera says background **and** at least ``min_views`` cameras say
-    foreground. Unknown views neither carve nor vote, so a subject near the edge of the volume, seen
-    by only some cameras, is kept as long as ``min_views`` of them see it.
+    The voxel is **kept** iff at most ``max_background`` cameras say background (default 0: none)
+    **and** at least ``min_views`` cameras say foreground. Unknown views neither carve nor vote, so a
+    subject near the edge of the volume, seen by only some cameras, is kept as long as ``min_views``
+    of them see it. ``max_background = 1`` is the k-of-n carve (k = n - 1): a hole in one camera's
+    mask no longer carves the body away in every camera, at the price of the phantom volume that
+    n - 1 cameras leave (docs/hull.md has the measurements).
 """
 from __future__ import annotations
 
@@ -168,7 +171,7 @@ def pad_masks(masks: Sequence[torch.Tensor], rig: CameraRig) -> torch.Tensor:
 
 
 def _check_inputs(masks: torch.Tensor, rig: CameraRig, camera_valid: torch.Tensor | None,
-                  min_views: int) -> tuple[torch.Tensor, CameraRig, torch.Tensor]:
+                  min_views: int, max_background: int = 0) -> tuple[torch.Tensor, CameraRig, torch.Tensor]:
     if not isinstance(masks, torch.Tensor):
         raise ShapeError(f"masks: expected a (B, C, H, W) tensor, got {type(masks).__name__}; "
                          "use pad_masks() for per-camera masks of different sizes")
@@ -202,13 +205,15 @@ def _check_inputs(masks: torch.Tensor, rig: CameraRig, camera_valid: torch.Tenso
         camera_valid = camera_valid.to(torch.bool)
     if isinstance(min_views, bool) or not isinstance(min_views, int) or min_views < 1:
         raise ConfigError(f"min_views must be an integer >= 1, got {min_views!r}")
+    if isinstance(max_background, bool) or not isinstance(max_background, int) or max_background < 0:
+        raise ConfigError(f"max_background must be an integer >= 0, got {max_background!r}")
     return masks, rig, camera_valid
 
 
 # ---------------------------------------------------------------------------------------- dense carve
 def carve_dense(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views: int = 2,
                 camera_valid: torch.Tensor | None = None, chunk_voxels: int = 1 << 17,
-                frame_ids: Sequence[int] | None = None) -> VoxelGrid:
+                frame_ids: Sequence[int] | None = None, max_background: int = 0) -> VoxelGrid:
     """Carve every voxel of ``grid`` against every camera (batched over frames).
 
     Args:
@@ -220,11 +225,12 @@ def carve_dense(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views:
         chunk_voxels: voxels projected at once (memory about ``chunk_voxels * C * (60 + 2 B)`` bytes).
         frame_ids: B numbers naming the frames in the warnings (e.g. the capture's frame indices);
             default 0 .. B-1.
+        max_background: the most cameras that may call a kept voxel background (see the module rule).
 
     Returns:
         a copy of ``grid`` with ``occupancy`` (B, X, Y, Z), ``valid`` (B,) and ``warnings``.
     """
-    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, min_views)
+    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, min_views, max_background)
     B, C, H, W = masks.shape
     X, Y, Z = grid.shape
     tab = _tables(grid, rig)
@@ -243,12 +249,12 @@ def carve_dense(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views:
         n = pix.shape[0]
         seen = inview.unsqueeze(0) & cv  # (B, n, C)
         fg = flat.index_select(1, pix.view(-1)).view(B, n, C) & seen
-        occ[:, i0:i1] = _rule(fg, seen, min_views).reshape(B, i1 - i0, Y, Z)
+        occ[:, i0:i1] = _rule(fg, seen, min_views, max_background).reshape(B, i1 - i0, Y, Z)
     return _finish(grid, occ, camera_valid, rig, frame_ids=frame_ids)
 
 
 def carve_reference(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_views: int = 2,
-                    camera_valid: torch.Tensor | None = None) -> torch.Tensor:
+                    camera_valid: torch.Tensor | None = None, max_background: int = 0) -> torch.Tensor:
     """The same rule as :func:`carve_dense` written as a plain per-frame, per-camera loop.
 
     Uses :meth:`CameraRig.project` and :meth:`CameraRig.in_view` directly. It is the test reference
@@ -260,16 +266,17 @@ def carve_reference(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_vi
         grid: the voxel grid.
         min_views: see the module rule.
         camera_valid: (B, C) bool, False where a camera has no data for a frame.
+        max_background: see the module rule.
 
     Returns:
         occupancy (B, X, Y, Z) bool.
     """
-    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, min_views)
+    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, min_views, max_background)
     B, C, H, W = masks.shape
     pts = grid.centers(rig.dtype, rig.device).reshape(-1, 3)
     out = []
     for b in range(B):
-        bg = torch.zeros(pts.shape[0], dtype=torch.bool, device=pts.device)
+        nbg = torch.zeros(pts.shape[0], dtype=torch.long, device=pts.device)
         nfg = torch.zeros(pts.shape[0], dtype=torch.long, device=pts.device)
         for c in range(C):
             if not bool(camera_valid[b, c]):
@@ -280,9 +287,9 @@ def carve_reference(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_vi
             ui = torch.floor(uv[0, :, 0] + 0.5).long().clamp(0, W - 1)
             vi = torch.floor(uv[0, :, 1] + 0.5).long().clamp(0, H - 1)
             f = masks[b, c][vi, ui]
-            bg |= seen & ~f
+            nbg += (seen & ~f).long()
             nfg += (seen & f).long()
-        out.append((~bg & (nfg >= min_views)).reshape(grid.shape))
+        out.append(((nbg <= max_background) & (nfg >= min_views)).reshape(grid.shape))
     return torch.stack(out)
 
 
@@ -290,7 +297,7 @@ def carve_reference(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, min_vi
 def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, levels: int | None = None,
                          min_views: int = 2, camera_valid: torch.Tensor | None = None,
                          distortion_margin_px: float = 0.25, distortion_guard: float = 0.25,
-                         frame_ids: Sequence[int] | None = None) -> VoxelGrid:
+                         frame_ids: Sequence[int] | None = None, max_background: int = 0) -> VoxelGrid:
     """Carve coarse to fine with summed-area tables; equal voxel for voxel to :func:`carve_dense`.
 
     Level ``l`` (0 = coarsest) has cells of ``s = 2**(levels-1-l)`` finest voxels per side (cells at
@@ -321,8 +328,9 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
     is *all background* (range inside the image, no foreground), *all foreground* (inside, all
     foreground), *possibly background* / *possibly foreground* (the clipped range has a background /
     foreground pixel) or all unknown (outside the image, behind, or no data). The cell is **empty** if
-    some camera is all background or fewer than ``min_views`` cameras are possibly foreground;
-    **full** if no camera is possibly background and at least ``min_views`` are all foreground;
+    more than ``max_background`` cameras are all background or fewer than ``min_views`` cameras are
+    possibly foreground; **full** if at most ``max_background`` cameras are possibly background and
+    at least ``min_views`` are all foreground;
     otherwise **mixed** and split into its (up to) 8 children. Both verdicts hold for every finest
     centre of the cell under the module's rule, so the result equals the dense carve. At the finest
     level (s = 1) the centre is tested exactly as :func:`carve_dense` tests it (the same elementwise
@@ -340,15 +348,16 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
         distortion_margin_px: target pad of the distorted footprint (sets the sampling step), pixels.
         distortion_guard: the guard region's border, as a fraction of the image size.
         frame_ids: B numbers naming the frames in the warnings; default 0 .. B-1.
+        max_background: see the module rule.
 
     Returns:
         a copy of ``grid`` with ``occupancy`` (B, X, Y, Z) bool, ``valid`` (B,) and ``warnings``.
     """
-    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, min_views)
+    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, min_views, max_background)
     L = _default_levels(grid) if levels is None else int(levels)
     if L < 1:
         raise ConfigError(f"levels must be >= 1, got {levels}")
-    st = _setup(masks, rig, grid, camera_valid, min_views, distortion_margin_px, distortion_guard)
+    st = _setup(masks, rig, grid, camera_valid, min_views, distortion_margin_px, distortion_guard, max_background)
     kept = _Kept(masks.shape[0], grid.shape, masks.device)
     _carve_levels(st, kept, L)
     return _finish(grid, kept.occ, camera_valid, rig, st.warnings, valid=kept.count > 0, faces=kept.touch > 0,
