@@ -27,10 +27,11 @@ hull:
   voxel_size: 0.01
   bounds: null
   max_extent:
-  - 2.5
-  - 2.5
-  - 2.2
+  - 3.0
+  - 3.0
+  - 3.0
   min_views: 2
+  max_background_views: 0
   coarse_to_fine: true
   max_surface_points: 15000
   surface_offset: 0.0

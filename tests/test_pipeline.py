@@ -350,9 +350,9 @@ def test_iou_masks_keep_each_cameras_field_of_view(width):
 
 
 def test_hull_warnings_name_the_capture_frames(capture):
-    """A carving volume that cuts the subject's head off: every frame's hull touches the top face,
-    and the warnings name frames 2..5 of the capture (``start=2``), each once, although the carve
-    runs in batches of 2 that number their frames 0 and 1."""
+    """A fixed carving volume that cuts the subject's head off: every frame's hull touches the top
+    face, and the hull sequence names frames 2..5 of the capture (``start=2``) as cut at +z, although
+    the carve runs in batches of 2 that number their frames 0 and 1; one warning lists them."""
     import re as _re
 
     from torchmocap.config import load_config
@@ -362,8 +362,9 @@ def test_hull_warnings_name_the_capture_frames(capture):
                              "hull.bounds=[-1.2,-1.2,0.0,1.2,1.2,1.2]"])
     with torch_threads(1):
         hulls = Pipeline(cfg, progress=False).hulls(Pipeline(cfg, progress=False).open_capture(capture))
-    touched = [int(_re.match(r"frame (\d+):", w).group(1)) for w in hulls.warnings if "touches" in w]
-    assert sorted(touched) == [2, 3, 4, 5], hulls.warnings
+    assert hulls.cut == {2: ["+z"], 3: ["+z"], 4: ["+z"], 5: ["+z"]}, hulls.cut
+    line = [w for w in hulls.warnings if "cuts the subject off" in w]
+    assert len(line) == 1 and "hull.bounds" in line[0] and _re.search(r"frame\(s\) 2, 3, 4, 5 ", line[0]), hulls.warnings
 
 
 def test_calibration_refinement_without_mediapipe_is_one_line(capture, tmp_path, capsys, monkeypatch):

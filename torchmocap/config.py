@@ -70,12 +70,19 @@ class HullConfig:
     voxel_size: float = 0.01
     """Finest voxel edge, metres."""
     bounds: Optional[list[float]] = None
-    """Carving volume [xmin, ymin, zmin, xmax, ymax, zmax] in metres; None: from the cameras'
-    common view, clipped to ``max_extent`` around the origin."""
-    max_extent: list[float] = field(default_factory=lambda: [2.5, 2.5, 2.2])
-    """Size (x, y, z) of the default volume centred on the origin, the floor at z = 0."""
+    """A fixed carving volume [xmin, ymin, zmin, xmax, ymax, zmax] in metres (frames whose subject
+    touches its faces are flagged ``hull_cut``); None: volumes that follow the subject batch by
+    batch and grow where it touches their faces (:mod:`torchmocap.volume`)."""
+    max_extent: list[float] = field(default_factory=lambda: [3.0, 3.0, 3.0])
+    """The largest (x, y, z) one batch's volume may grow to (z from the floor); also the volume
+    around the origin when the coarse pass finds nothing."""
     min_views: int = 2
-    """A voxel is kept only if at least this many cameras see it, and none sees it as background."""
+    """A voxel is kept only if at least this many cameras see it as foreground (and at most
+    ``max_background_views`` as background)."""
+    max_background_views: Any = 0
+    """The most cameras that may call a kept voxel background: 0 is the strict visual hull, 1 the
+    k-of-n carve that survives a hole in one camera's mask (a shirt the colour of the wall) at the
+    price of phantom volume; ``auto``: 1 with 6 or more cameras, else 0 (docs/hull.md)."""
     coarse_to_fine: bool = True
     """Use the coarse-to-fine carve (identical result to the dense carve, faster)."""
     max_surface_points: int = 15000
@@ -91,7 +98,8 @@ class HullConfig:
     coarse_frames: int = 5
     """Evenly spaced frames carved by the coarse first pass."""
     margin: float = 0.25
-    """Padding (m) around the coarse pass's box of the subject."""
+    """Padding (m) around the subject's box (the coarse pass's, then the previous batch's), and the
+    step by which a volume grows where the subject touches its faces."""
     contour_rays: int = 400
     """Silhouette contour rays per frame (:mod:`torchmocap.contours`), shared evenly by the cameras,
     from the carve's full-resolution masks; those that miss the hull by more than two voxels are
@@ -312,6 +320,12 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"config key 'batch_size' must be >= 1, got {cfg.batch_size}")
     if cfg.hull.bounds is not None and len(cfg.hull.bounds) != 6:
         raise ConfigError("config key 'hull.bounds' must be [xmin, ymin, zmin, xmax, ymax, zmax]")
+    mb = cfg.hull.max_background_views
+    if mb != "auto" and (isinstance(mb, bool) or not isinstance(mb, int) or mb < 0):
+        raise ConfigError(f"config key 'hull.max_background_views': expected 'auto' or an integer >= 0, got {mb!r}")
+    if len(cfg.hull.max_extent) != 3 or min(cfg.hull.max_extent) <= 0:
+        raise ConfigError(f"config key 'hull.max_extent': expected 3 positive sizes (x, y, z) in metres, "
+                          f"got {list(cfg.hull.max_extent)}")
     from dataclasses import fields
 
     from .silhouettes import SilhouetteParams

@@ -49,9 +49,9 @@ class CaptureFrames(Dataset):
         for k, (cap, run) in enumerate(zip(self._caps, runs)):
             frames = self.pipeline.frame_indices(cap)
             state = self.pipeline.prepare_silhouettes(cap, frames)
-            grid, _ = self.pipeline.grid(cap, state, frames)
+            volume, _ = self.pipeline.volume(cap, state, frames)
             self._state.append(state)
-            self._grids.append(grid)
+            self._grids.append(volume)
             self._poses.append(self._load_poses(self.captures[k], run))
             self.index += [(k, int(f)) for f in frames]
 
@@ -75,7 +75,8 @@ class CaptureFrames(Dataset):
         k, f = self.index[i]
         cap = self._caps[k]
         masks = self.pipeline.silhouettes(cap, [f], self._state[k])
-        carved = self.pipeline.carve(masks, cap.rig, self._grids[k])
+        carved = self._grids[k].carve(lambda g: self.pipeline.carve(masks, cap.rig, g, frame_ids=[f]), [f],
+                                      remember=False).carved
         sp = surface_points(carved, max_points=self.config.hull.max_surface_points, dtype=self.pipeline.dtype)
         n = int(sp.lengths[0])
         item = {"capture": k, "frame": f, "masks": masks[0], "points": sp.points[0, :n],

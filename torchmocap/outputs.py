@@ -224,6 +224,15 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
         write_report_md(out, result, truth_angles=truth_angles)
 
 
+def _volume_line(g: dict) -> str:
+    """One line of report.md on the carving volumes (``report.json``'s ``grid``)."""
+    where = ("in the fixed volume " + f"{g['fixed_bounds'][0]} – {g['fixed_bounds'][1]} m" if g.get("fixed_bounds")
+             else f"in volumes that follow the subject ({g['batches']} batches, {g['regrown']} re-carved larger)")
+    box = (f"; the subject within {g['subject_bounds_min']} – {g['subject_bounds_max']} m"
+           if g.get("subject_bounds_min") else "")
+    return f"voxel size {g['voxel_size'] * 100:.3g} cm {where}{box}"
+
+
 def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | None = None) -> Path:
     """report.md with plots: residuals, IoU and joint mismatch over time, trajectories, knees
     (with ``truth_angles``, joint -> (T, 3) degrees on the run's frames, drawn dashed)."""
@@ -244,8 +253,7 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
         plot_knee_angles(pdir / "knee_angles.png", t, result.angles, truth=truth_angles)
     lines = ["# torchmocap run report", "", f"- capture: `{rep['capture']}`",
              f"- frames: {len(t)} ({int(valid.sum())} tracked), {rep['fps']:.3g} fps, cameras: {', '.join(rep['cameras'])}",
-             f"- silhouettes: {rep['silhouette_method']}; voxel size {rep['grid']['voxel_size'] * 100:.3g} cm over "
-             f"{[round(v, 2) for v in rep['grid']['bounds_min']]} – {[round(v, 2) for v in rep['grid']['bounds_max']]} m",
+             f"- silhouettes: {rep['silhouette_method']}; {_volume_line(rep['grid'])}",
              f"- body model: {rep['model'].get('name')} (stature {rep['model'].get('stature', float('nan')):.3f} m, "
              f"volume {rep['model'].get('volume', float('nan')) * 1000:.1f} L)",
              f"- device: {rep['device']}", ""]

@@ -36,6 +36,10 @@ IOU_MAX_SIDE = 320
 #: them into ``--out`` once the run has succeeded (a failed run leaves no half-written folder).
 STAGING_FOLDER = ".torchmocap-partial"
 
+#: ``hull.max_background_views: auto`` tolerates one camera's background verdict (the k-of-n carve)
+#: from this many cameras on (docs/hull.md has the measurements behind it).
+AUTO_K_OF_N_CAMERAS = 6
+
 
 @dataclass
 class HullSequence:
@@ -80,6 +84,9 @@ class HullSequence:
     """The cameras' names, in the order of the masks' camera axis."""
     capture: Optional[str] = None
     """The capture folder."""
+    cut: dict = field(default_factory=dict)
+    """Capture frame -> the faces of its carving volume that still cut the subject off (after the
+    volume grew; :mod:`torchmocap.volume`); empty when the volume held the subject in every frame."""
 
 
 @dataclass
@@ -253,83 +260,28 @@ class Pipeline:
 
     # ------------------------------------------------------------------ calibration
     def refine_calibration(self, capture, indices: np.ndarray) -> dict[str, Any] | None:
-        """``calibration.refine=landmarks``: turn each camera about its centre so that MediaPipe's
-        body landmarks of ``calibration.refine_frames`` evenly spaced frames reproject
-        consistently, and install the refined rig on ``capture``.
-
-        Returns:
-            the report entry (per camera: the turn in degrees, the mean reprojection offset and
-            RMS in pixels before and after), or None when ``calibration.refine`` is ``none``.
-        """
-        from .calibration.refine import landmark_correspondences, refine_rotations
-        from .landmarks import detect_landmarks_sequence
-
-        c = self.config.calibration
-        if c.refine == "none":
+        """``calibration.refine=landmarks``: refine the cameras from the subject's landmarks and install
+        the refined rig on ``capture`` (:func:`torchmocap.calibration.refine.refine_capture`); None when
+        ``calibration.refine`` is ``none``."""
+        if self.config.calibration.refine == "none":
             return None
-        from .silhouettes import _import_mediapipe
+        from .calibration.refine import refine_capture
 
-        _import_mediapipe("calibration.refine=landmarks")  # the extra is checked before any work
-        n = min(len(indices), c.refine_frames)
-        pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
-        rig = capture.rig
-        bar = self._bar(len(pick), "calibration landmarks")
-
-        def frames():  # read one frame at a time
-            for i in pick:
-                yield capture.read_frames([i])[0]
-                bar.update(1)
-
-        pixels, vis = detect_landmarks_sequence(frames(), rig.sizes, self.config.silhouettes.mediapipe_complexity)
-        bar.close()
-        P, W, used = landmark_correspondences(pixels, vis, rig)
-        if len(used) == 0:
-            raise TorchmocapError(f"calibration.refine=landmarks: no two cameras found the person in "
-                                  f"any of frames {pick}")
-        ref = refine_rotations(P, W, rig, prior=c.refine_prior)
-        capture.rig = ref.rig
-        cams = list(rig.names)
-        per = lambda x, nd=2: {cam: [round(float(a), nd) for a in x[k]] for k, cam in enumerate(cams)}  # noqa: E731
-        info = {
-            "method": "landmarks",
-            "frames": [pick[u] for u in used],
-            "points": ref.num_points,
-            "rotation_deg": {cam: round(float(ref.degrees[k]), 4) for k, cam in enumerate(cams)},
-            "rotvec_deg": per(torch.rad2deg(ref.rotvec), 4),
-            "offset_px_before": per(ref.bias_before),
-            "offset_px_after": per(ref.bias_after),
-            "rms_px_before": {cam: round(float(ref.rms_before[k]), 2) for k, cam in enumerate(cams)},
-            "rms_px_after": {cam: round(float(ref.rms_after[k]), 2) for k, cam in enumerate(cams)},
-            "warnings": [f"calibration: camera {cam} was turned by {float(ref.degrees[k]):.2f} deg to fit the "
-                         f"landmarks (more than calibration.refine_warn_deg={c.refine_warn_deg}); check "
-                         "or redo its calibration" for k, cam in enumerate(cams)
-                         if float(ref.degrees[k]) > c.refine_warn_deg],
-        }
-        return info
+        return refine_capture(capture, indices, self.config, lambda n: self._bar(n, "calibration landmarks"))
 
     # ------------------------------------------------------------------ hull
-    def grid(self, capture, state=None, indices: np.ndarray | None = None):
-        """The carving volume: ``hull.bounds`` if set, else found by a coarse first pass."""
-        from .hull import VoxelGrid
+    def volume(self, capture, state=None, indices: np.ndarray | None = None):
+        """The carving volumes (:class:`~torchmocap.volume.VolumeTracker`): ``hull.bounds`` if set,
+        else boxes that follow the subject, seeded by a coarse pass over a few frames."""
+        from .volume import VolumeTracker, camera_region, coarse_boxes
 
         h = self.config.hull
+        region = camera_region(capture.rig, h.max_extent[2])
         if h.bounds is not None:
-            b = h.bounds
-            return VoxelGrid.from_bounds(b[:3], b[3:], h.voxel_size), []
-        return self._auto_grid(capture, state, indices)
-
-    def _auto_grid(self, capture, state, indices):
-        """Carve a few evenly spaced frames coarsely over the cameras' region; pad the union box."""
-        from .hull import VoxelGrid, carve_dense, hull_stats
-
-        h = self.config.hull
-        rig = capture.rig.to(self.device, self.dtype)
-        centers = rig.centers
-        lo = centers.amin(0).tolist()
-        hi = centers.amax(0).tolist()
-        region_lo = [lo[0], lo[1], 0.0]
-        region_hi = [hi[0], hi[1], max(2.5, h.max_extent[2])]
-        coarse = VoxelGrid.from_bounds(region_lo, region_hi, h.coarse_voxel_size)
+            b = list(h.bounds)
+            return VolumeTracker(h.voxel_size, h.margin, h.max_extent, region, fixed=(b[:3], b[3:])), []
+        indices = self.frame_indices(capture) if indices is None else np.asarray(indices)
+        state = state or self.prepare_silhouettes(capture, indices)
         n = min(len(indices), h.coarse_frames)
         pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
         if state.method == "mediapipe":
@@ -340,44 +292,15 @@ class Pipeline:
             masks = clean_masks(seg(capture.read_frames(pick).to(self.device)), state.params)
         else:
             masks = self.silhouettes(capture, pick, state)
-        C = len(rig)
+        C = len(capture.rig)
+        # over the whole cameras' region, voxels seen by only two cameras form phantom blobs larger
+        # than the subject: the coarse pass needs most cameras, and keeps each frame's largest blob
         mv = h.coarse_min_views or max(h.min_views, C - C // 4)
-        carved = carve_dense(masks, rig, coarse, min_views=min(mv, C))
-        # with few cameras, voxels seen by only some of them form phantom blobs far from the
-        # subject: keep each frame's largest connected blob
-        from scipy import ndimage
-
-        occ = carved.occupancy.cpu().numpy()
-        for b in range(occ.shape[0]):
-            lab, n = ndimage.label(occ[b])
-            if n > 1:
-                sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
-                occ[b] = lab == (1 + int(np.argmax(sizes)))
-        carved = carved.with_occupancy(torch.from_numpy(occ).to(carved.occupancy.device))
-        st = hull_stats(carved, dtype=self.dtype)
-        warn: list[str] = []
-        if not bool(st.valid.any()):
-            warn.append("coarse pass: no frame gave a hull; using the default volume around the origin")
-            ext = h.max_extent
-            return VoxelGrid.from_bounds([-ext[0] / 2, -ext[1] / 2, 0.0], [ext[0] / 2, ext[1] / 2, ext[2]],
-                                         h.voxel_size), warn
-        v = st.valid
-        bmin = st.bbox_min[v].amin(0) - h.margin
-        bmax = st.bbox_max[v].amax(0) + h.margin
-        bmin[2] = max(0.0, float(bmin[2]))
-        size = bmax - bmin
-        ext = torch.tensor(h.max_extent, dtype=size.dtype, device=size.device)
-        if bool((size > ext + 1e-9).any()):
-            warn.append(f"coarse pass: the subject's box {[round(float(s), 2) for s in size]} m exceeds "
-                        f"hull.max_extent {list(h.max_extent)}; clipped around the centre of volume")
-            c = st.center[v].mean(0)
-            over = size > ext  # clip only the axes that do not fit, around the centre of volume
-            bmin = torch.where(over, torch.maximum(bmin, c - ext / 2), bmin)
-            bmax = torch.where(over, torch.minimum(bmax, c + ext / 2), bmax)
-            if bool(over[2]):  # vertically, keep the floor and cut at the top
-                bmin[2] = max(0.0, float(bmin[2]))
-                bmax[2] = bmin[2] + ext[2]
-        return VoxelGrid.from_bounds(bmin.tolist(), bmax.tolist(), h.voxel_size), warn
+        boxes = coarse_boxes(masks, capture.rig.to(self.device, self.dtype), region, h.coarse_voxel_size, mv)
+        warn = []
+        if all(b is None for b in boxes):
+            warn.append("coarse pass: no frame gave a hull; starting from the default volume around the origin")
+        return VolumeTracker(h.voxel_size, h.margin, h.max_extent, region, coarse=dict(zip(pick, boxes))), warn
 
     def carve(self, masks: torch.Tensor, rig: CameraRig, grid, frame_ids: Sequence[int] | None = None):
         """Carve (B, C, H, W) masks into the grid (dense or coarse-to-fine per the config);
@@ -385,8 +308,41 @@ class Pipeline:
         from .hull import carve_coarse_to_fine, carve_dense
 
         rig = rig.to(self.device, self.dtype)
-        carve = carve_coarse_to_fine if self.config.hull.coarse_to_fine else carve_dense
-        return carve(masks, rig, grid, min_views=self.config.hull.min_views, frame_ids=frame_ids)
+        h = self.config.hull
+        carve = carve_coarse_to_fine if h.coarse_to_fine else carve_dense
+        return carve(masks, rig, grid, min_views=h.min_views, frame_ids=frame_ids,
+                     max_background=self.max_background(len(rig)))
+
+    def max_background(self, num_cameras: int) -> int:
+        """``hull.max_background_views`` for a rig of this many cameras (``auto``: see the config)."""
+        m = self.config.hull.max_background_views
+        if m == "auto":
+            return 1 if num_cameras >= AUTO_K_OF_N_CAMERAS else 0
+        return int(m)
+
+    def carved_batches(self, capture, indices: np.ndarray | None = None, state=None):
+        """Silhouettes and hulls of the selected frames, batch by batch, in volumes that follow the
+        subject: yields ``(frames, masks, batch)`` with the capture frame indices (list), the
+        (B, C, H, W) bool masks and a :class:`~torchmocap.volume.CarvedBatch` (``batch.carved`` the
+        carved grid, ``batch.cut`` the frames the volume still cuts). ``self.last_volume`` is the
+        :class:`~torchmocap.volume.VolumeTracker` (its ``summary()`` goes into report.json)."""
+        indices = self.frame_indices(capture) if indices is None else np.asarray(indices)
+        t0 = time.perf_counter()
+        state = state or self.prepare_silhouettes(capture, indices)
+        volume, warnings = self.volume(capture, state, indices)
+        self.last_volume = volume
+        self._tic("silhouettes", t0)
+        self.volume_warnings = warnings
+        bs = self.config.batch_size
+        for s in range(0, len(indices), bs):
+            idx = indices[s:s + bs].tolist()
+            t0 = time.perf_counter()
+            masks = self.silhouettes(capture, idx, state)
+            self._tic("silhouettes", t0)
+            t0 = time.perf_counter()
+            batch = volume.carve(lambda g: self.carve(masks, capture.rig, g, frame_ids=idx), idx)
+            self._tic("hull", t0)
+            yield idx, masks, batch
 
     def hulls(self, capture, indices: np.ndarray | None = None) -> HullSequence:
         """Silhouettes and hulls of every selected frame, streamed by batches."""
@@ -395,25 +351,22 @@ class Pipeline:
         indices = self.frame_indices(capture) if indices is None else np.asarray(indices)
         t0 = time.perf_counter()
         state = self.prepare_silhouettes(capture, indices)
-        grid, warnings = self.grid(capture, state, indices)
         self._tic("silhouettes", t0)
-        self.last_grid = grid
         rig = capture.rig
-        pts, nrm, lens, stats, small, small_sizes, rays = [], [], [], [], [], None, []
+        pts, nrm, lens, stats, small, small_sizes, rays, cut = [], [], [], [], [], None, [], {}
+        warnings: list[str] = []
         n_rays = self.config.hull.contour_rays
         if n_rays > 0:
             from .contours import contour_rays, rays_near_hull
 
             ray_rig = rig.to(self.device, self.dtype)
-        bs = self.config.batch_size
         bar = self._bar(len(indices), "silhouettes + hull")
-        for s in range(0, len(indices), bs):
-            idx = indices[s:s + bs].tolist()
+        for idx, masks, batch in self.carved_batches(capture, indices, state):
+            if not warnings:
+                warnings += self.volume_warnings
             t0 = time.perf_counter()
-            masks = self.silhouettes(capture, idx, state)
-            self._tic("silhouettes", t0)
-            t0 = time.perf_counter()
-            carved = self.carve(masks, rig, grid, frame_ids=idx)
+            carved, grid = batch.carved, batch.carved
+            cut.update(batch.cut)
             sp = surface_points(carved, max_points=self.config.hull.max_surface_points, dtype=self.dtype)
             if self.config.hull.surface_offset:
                 # boundary-voxel centres lie on average half a voxel inside the carved surface
@@ -425,7 +378,7 @@ class Pipeline:
                 r = contour_rays(masks.to(self.device), ray_rig, max(1, n_rays // len(rig)))
                 rays.append(rays_near_hull(r, sp.points, sp.lengths, 2 * grid.voxel_size))
             self._tic("hull", t0)
-            warnings += carved.warnings
+            warnings += [w for w in carved.warnings if "touches the volume" not in w]
             for b in range(len(idx)):
                 n = int(sp.lengths[b])
                 pts.append(sp.points[b, :n])
@@ -447,6 +400,14 @@ class Pipeline:
         valid = cat("valid")
         for f in np.nonzero(~valid.cpu().numpy())[0]:
             warnings.append(f"frame {int(indices[f])}: empty hull; the frame is marked missing")
+        if cut:
+            ks = sorted(cut)
+            which = ", ".join(str(k) for k in ks[:10]) + (f" and {len(ks) - 10} more" if len(ks) > 10 else "")
+            how = ("the fixed volume hull.bounds" if self.config.hull.bounds is not None
+                   else "the carving volume, grown to hull.max_extent or the cameras' region,")
+            warnings.append(f"{how} cuts the subject off in {len(ks)} frame(s): frame(s) {which} (frame {ks[0]} at its "
+                            f"{', '.join(cut[ks[0]])} face(s)); they are flagged (hull_cut). Check hull.bounds / "
+                            "hull.max_extent, or the masks")
         landmarks = None
         if state.landmarks:
             lm = [state.landmarks[int(i)] for i in indices]
@@ -459,7 +420,7 @@ class Pipeline:
                             cat("center"), cat("bbox_min"), cat("bbox_max"), valid,
                             torch.cat(small), small_sizes, indices, warnings, landmarks, rays or None,
                             silhouette_method=state.method, cameras=list(capture.cameras),
-                            capture=str(capture.folder))
+                            capture=str(capture.folder), cut=cut)
 
     # ------------------------------------------------------------------ body model
     def select_model(self, hulls: HullSequence):
@@ -843,7 +804,8 @@ class Pipeline:
                     + list(res.warnings))
         from .quality import frame_flags, summarize_flags
 
-        flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality)
+        flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality,
+                            hull_cut=hulls.cut)
         if flags:
             warnings.append(f"flagged frames: {summarize_flags(flags, len(indices))}; see frame_flags in report.json")
         self._refuse_unmatched(flags, len(indices), iou, capture)
@@ -855,8 +817,7 @@ class Pipeline:
             "cameras": capture.cameras,
             "fps": float(capture.fps),
             "silhouette_method": self.silhouette_method(capture),
-            "grid": {"bounds_min": list(self.last_grid.bounds_min), "bounds_max": list(self.last_grid.bounds_max),
-                     "voxel_size": self.last_grid.voxel_size, "shape": list(self.last_grid.shape)},
+            "grid": self.last_volume.summary(),
             "model": selection,
             "calibration_refinement": refinement,
             "valid": valid.tolist(),

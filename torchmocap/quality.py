@@ -7,11 +7,13 @@ measured and returns one record per problem::
     {"frame": 12, "camera": "cam03", "check": "iou", "reason": "silhouette IoU 0.41 in cam03 (its median 0.93)"}
 
 (``camera`` is None when no single camera is to blame; ``check`` is one of ``not_tracked``,
-``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
+``hull_cut``, ``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
 :class:`QualityConfig` (the run config's ``quality`` node):
 
 - **not tracked**: the tracker or the hull stage gave up on the frame (empty hull, too few
   points, a diverging fit);
+- **hull cut**: the carving volume still cuts the subject off at one of its faces after it grew
+  (:mod:`torchmocap.volume`): the hull lacks a head, a hand or the feet;
 - **silhouette IoU** of the posed model against one camera's mask, far below that camera's
   usual value (a camera covered, a late video, a second person) or below an absolute floor in
   every camera (the model does not match the masks at all);
@@ -90,6 +92,7 @@ def frame_flags(
     times: np.ndarray,
     config: QualityConfig | None = None,
     not_tracked: dict[int, str] | None = None,
+    hull_cut: dict[int, Sequence[str]] | None = None,
 ) -> list[dict[str, Any]]:
     """The flags of a tracked run (see the module), sorted by frame.
 
@@ -103,6 +106,8 @@ def frame_flags(
         times: (T,) seconds.
         config: the thresholds (default :class:`QualityConfig`).
         not_tracked: frame index (position in ``frames``) -> why it was not tracked, optional.
+        hull_cut: capture frame -> the faces of the carving volume that cut the subject off
+            (:attr:`torchmocap.pipeline.HullSequence.cut`), optional.
 
     Returns:
         ``[{"frame", "camera", "check", "reason"}, ...]``.
@@ -112,6 +117,8 @@ def frame_flags(
     out: list[dict[str, Any]] = []
     for t in np.nonzero(~valid)[0]:
         _flag(out, frames[t], "not_tracked", "not tracked" + (f": {not_tracked[t]}" if not_tracked and t in not_tracked else ""))
+    for f, faces in sorted((hull_cut or {}).items()):
+        _flag(out, f, "hull_cut", f"the carving volume cuts the subject off at its {', '.join(faces)} face(s)")
     _iou_flags(out, frames, valid, np.asarray(iou, dtype=float), cameras, q)
     _angle_flags(out, frames, valid, angles, q)
     _jump_flags(out, frames, valid, np.asarray(joint_centers, dtype=float), np.asarray(times, dtype=float), q)

@@ -22,14 +22,15 @@ agreement with the masks (a measure that uses no landmark) rose from 0.882 to 0.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 
 from ..cameras import CameraRig, triangulate_rays
 from ..errors import TorchmocapError, check_shape
 
-__all__ = ["Refinement", "refine_rotations", "landmark_correspondences", "reprojection_stats",
+__all__ = ["Refinement", "refine_rotations", "refine_capture", "landmark_correspondences", "reprojection_stats",
            "CALIBRATION_LANDMARKS"]
 
 #: BlazePose landmarks that mark the same 3D point in every view: shoulders, elbows, wrists and
@@ -215,3 +216,61 @@ def landmark_correspondences(pixels: torch.Tensor, visibility: torch.Tensor, rig
     if not used:
         return torch.zeros(C, 0, 2, dtype=torch.float64), torch.zeros(C, 0, dtype=torch.float64), used
     return torch.cat(px_out, 1), torch.cat(w_out, 1), used
+
+
+def refine_capture(capture, indices: np.ndarray, config, bar_factory) -> dict[str, Any]:
+    """``calibration.refine=landmarks``: turn each camera about its centre so that MediaPipe's
+    body landmarks of ``calibration.refine_frames`` evenly spaced frames reproject
+    consistently, and install the refined rig on ``capture``.
+
+    Args:
+        capture: the open :class:`~torchmocap.capture.Capture` (its ``rig`` is replaced).
+        indices: the run's capture frames.
+        config: the run config (its ``calibration`` and ``silhouettes`` nodes).
+        bar_factory: ``n -> progress bar`` with ``update`` and ``close``.
+
+    Returns:
+        the report entry (per camera: the turn in degrees, the mean reprojection offset and
+        RMS in pixels before and after).
+    """
+    from ..landmarks import detect_landmarks_sequence
+    from ..silhouettes import _import_mediapipe
+
+    c = config.calibration
+    _import_mediapipe("calibration.refine=landmarks")  # the extra is checked before any work
+    n = min(len(indices), c.refine_frames)
+    pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
+    rig = capture.rig
+    bar = bar_factory(len(pick))
+
+    def frames():  # read one frame at a time
+        for i in pick:
+            yield capture.read_frames([i])[0]
+            bar.update(1)
+
+    pixels, vis = detect_landmarks_sequence(frames(), rig.sizes, config.silhouettes.mediapipe_complexity)
+    bar.close()
+    P, W, used = landmark_correspondences(pixels, vis, rig)
+    if len(used) == 0:
+        raise TorchmocapError(f"calibration.refine=landmarks: no two cameras found the person in "
+                              f"any of frames {pick}")
+    ref = refine_rotations(P, W, rig, prior=c.refine_prior)
+    capture.rig = ref.rig
+    cams = list(rig.names)
+    per = lambda x, nd=2: {cam: [round(float(a), nd) for a in x[k]] for k, cam in enumerate(cams)}  # noqa: E731
+    info = {
+        "method": "landmarks",
+        "frames": [pick[u] for u in used],
+        "points": ref.num_points,
+        "rotation_deg": {cam: round(float(ref.degrees[k]), 4) for k, cam in enumerate(cams)},
+        "rotvec_deg": per(torch.rad2deg(ref.rotvec), 4),
+        "offset_px_before": per(ref.bias_before),
+        "offset_px_after": per(ref.bias_after),
+        "rms_px_before": {cam: round(float(ref.rms_before[k]), 2) for k, cam in enumerate(cams)},
+        "rms_px_after": {cam: round(float(ref.rms_after[k]), 2) for k, cam in enumerate(cams)},
+        "warnings": [f"calibration: camera {cam} was turned by {float(ref.degrees[k]):.2f} deg to fit the "
+                     f"landmarks (more than calibration.refine_warn_deg={c.refine_warn_deg}); check "
+                     "or redo its calibration" for k, cam in enumerate(cams)
+                     if float(ref.degrees[k]) > c.refine_warn_deg],
+    }
+    return info
