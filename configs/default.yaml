@@ -31,7 +31,9 @@ hull:
   - 3.0
   - 3.0
   min_views: 2
-  max_background_views: 0
+  max_background_views: auto
+  fault_fraction: 0.06
+  fault_ratio: 2.0
   coarse_to_fine: true
   max_surface_points: 15000
   surface_offset: 0.0

@@ -37,6 +37,7 @@ from torchmocap.hull import (
     VoxelGrid,
     carve_coarse_to_fine,
     carve_dense,
+    camera_vetoes,
     carve_reference,
     hull_mesh,
     hull_stats,
@@ -361,6 +362,32 @@ def test_k_of_n_carve_tolerates_one_wrong_camera(rig):
     assert bool(carve_coarse_to_fine(holed, rig, grid, max_background=1).occupancy[0, i, j, k])
     with pytest.raises(ConfigError, match="max_background"):
         carve_dense(masks, rig, grid, max_background=-1)
+    # the vetoes name the camera with the hole; the unvetoed voxels are exactly the strict carve
+    vetoes, strict_part = camera_vetoes(k_of_n, holed, rig)
+    # (the others veto the k-of-n carve's own phantom voxels, which one camera alone rules out)
+    assert int(vetoes[0, 0]) > 5 * int(vetoes[0, 1:].max())
+    assert torch.equal(strict_part, strict.occupancy)
+    assert int(vetoes[0].sum()) == int((k_of_n.occupancy & ~strict.occupancy).sum())  # one veto each
+
+
+def test_camera_vetoes_equal_the_strict_carve_on_blobs():
+    """On random blobs with distortion and a camera without data, the unvetoed voxels of the 1-of-n
+    and 2-of-n carves are the strict carve, and the vetoes count each camera's background verdicts."""
+    r = _distorted_rig()
+    W, H = SIZE
+    grid = VoxelGrid((-1.2, -1.1, 0.0), 0.05, (48, 45, 44))
+    masks = torch.stack([_blobs(8, H, W, s, thresh=0.4) for s in (11, 12)])
+    cv = torch.ones(2, 8, dtype=torch.bool)
+    cv[0, 1] = False
+    strict = carve_dense(masks, r, grid, min_views=3, camera_valid=cv).occupancy
+    for mb in (1, 2):
+        loose = carve_coarse_to_fine(masks, r, grid, min_views=3, camera_valid=cv, max_background=mb)
+        vetoes, part = camera_vetoes(loose, masks, r, camera_valid=cv)
+        assert torch.equal(part, strict)
+        assert int(vetoes[0, 1]) == 0  # no data: no veto
+        # each extra voxel is vetoed by 1..mb cameras
+        extra = int((loose.occupancy & ~strict).sum())
+        assert extra <= int(vetoes.sum()) <= mb * extra and extra > 0
 
 
 # ------------------------------------------------------------------------------------------ bad input

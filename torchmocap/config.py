@@ -79,10 +79,21 @@ class HullConfig:
     min_views: int = 2
     """A voxel is kept only if at least this many cameras see it as foreground (and at most
     ``max_background_views`` as background)."""
-    max_background_views: Any = 0
+    max_background_views: Any = "auto"
     """The most cameras that may call a kept voxel background: 0 is the strict visual hull, 1 the
     k-of-n carve that survives a hole in one camera's mask (a shirt the colour of the wall) at the
-    price of phantom volume; ``auto``: 1 with 6 or more cameras, else 0 (docs/hull.md)."""
+    price of phantom volume. ``auto`` (4 or more cameras, so that three views still agree; else 0):
+    carve 1-of-n, and keep that hull only
+    in frames where one camera is at fault (``fault_fraction``, ``fault_ratio``; the frame is
+    flagged ``mask_fault`` naming it); every other frame gets exactly the strict hull."""
+    fault_fraction: float = 0.06
+    """``auto``: a camera is at fault when it alone calls at least this share of the 1-of-n hull's
+    voxels background (clean 8-camera frames of the demo: at most 0.035)..."""
+    fault_ratio: float = 2.0
+    """... and at least this many times the share of any other camera (clean demo frames: at most
+    1.35; the 1-of-n hull's own phantom voxels are vetoed by every camera alike), and at most half
+    of the hull (a camera that vetoes more disagrees with everything, or another camera, covered,
+    constrains nothing)."""
     coarse_to_fine: bool = True
     """Use the coarse-to-fine carve (identical result to the dense carve, faster)."""
     max_surface_points: int = 15000

@@ -46,6 +46,7 @@ __all__ = [
     "hull_stats",
     "HullStats",
     "hull_mesh",
+    "camera_vetoes",
 ]
 
 
@@ -362,6 +363,51 @@ def carve_coarse_to_fine(masks: torch.Tensor, rig: CameraRig, grid: VoxelGrid, l
     _carve_levels(st, kept, L)
     return _finish(grid, kept.occ, camera_valid, rig, st.warnings, valid=kept.count > 0, faces=kept.touch > 0,
                    frame_ids=frame_ids)
+
+
+# ---------------------------------------------------------------------------------------- vetoes
+def camera_vetoes(carved: VoxelGrid, masks: torch.Tensor, rig: CameraRig, camera_valid: torch.Tensor | None = None,
+                  chunk: int = 1 << 18) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which kept voxels of a (k-of-n) carve each camera calls background.
+
+    Each kept voxel centre is looked up in every camera exactly as the carve looks it up (the same
+    projection code, nearest pixel), so the voxels no camera vetoes are exactly the strict carve
+    (``max_background=0``) of the same masks.
+
+    Args:
+        carved: a carved :class:`VoxelGrid` (e.g. ``max_background=1``).
+        masks: its (B, C, H, W) bool masks.
+        rig: the C cameras.
+        camera_valid: (B, C) bool, False where a camera has no data.
+        chunk: voxels projected at once.
+
+    Returns:
+        ``vetoes`` (B, C) long, the kept voxels each camera calls background per frame, and
+        ``strict`` (B, X, Y, Z) bool, the kept voxels no camera calls background.
+    """
+    occ, grid = _occ_of(carved, None)
+    masks, rig, camera_valid = _check_inputs(masks, rig, camera_valid, 1)
+    B, C, H, W = masks.shape
+    tab = _tables(grid, rig)
+    idx = occ.nonzero()  # (N, 4): frame, i, j, k
+    vetoes = torch.zeros(B, C, dtype=torch.long, device=occ.device)
+    strict = occ.clone()
+    flat = masks.reshape(-1)
+    cam_ar = torch.arange(C, device=occ.device)
+    for s0 in range(0, idx.shape[0], chunk):
+        e = idx[s0:s0 + chunk]
+        cam = (tab.ax.index_select(0, e[:, 1]) + tab.ay.index_select(0, e[:, 2])) + tab.az.index_select(0, e[:, 3])
+        u, v = _pixels(cam[:, 0], cam[:, 1], cam[:, 2], rig)
+        pix, inview = _nearest(u, v, cam[:, 2], rig, W)  # (n, C)
+        seen = inview & camera_valid.index_select(0, e[:, 0])
+        off = (e[:, 0:1] * C + cam_ar) * (H * W)
+        bg = seen & ~flat.index_select(0, (pix + off).view(-1)).view(pix.shape)
+        vetoes.index_put_((e[:, 0:1].expand_as(bg)[bg], cam_ar.expand_as(bg)[bg]),
+                          torch.ones(int(bg.sum()), dtype=torch.long, device=occ.device), accumulate=True)
+        hit = bg.any(1)
+        h = e[hit]
+        strict[h[:, 0], h[:, 1], h[:, 2], h[:, 3]] = False
+    return vetoes, strict
 
 
 # ---------------------------------------------------------------------------------------- finishing

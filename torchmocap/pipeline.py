@@ -36,10 +36,6 @@ IOU_MAX_SIDE = 320
 #: them into ``--out`` once the run has succeeded (a failed run leaves no half-written folder).
 STAGING_FOLDER = ".torchmocap-partial"
 
-#: ``hull.max_background_views: auto`` tolerates one camera's background verdict (the k-of-n carve)
-#: from this many cameras on (docs/hull.md has the measurements behind it).
-AUTO_K_OF_N_CAMERAS = 6
-
 
 @dataclass
 class HullSequence:
@@ -87,6 +83,12 @@ class HullSequence:
     cut: dict = field(default_factory=dict)
     """Capture frame -> the faces of its carving volume that still cut the subject off (after the
     volume grew; :mod:`torchmocap.volume`); empty when the volume held the subject in every frame."""
+    faults: dict = field(default_factory=dict)
+    """Capture frame -> (camera, share of the hull it alone called background): the frames whose
+    hull overruled one camera at fault (``hull.max_background_views: auto``)."""
+    consistency: Optional[torch.Tensor] = None
+    """(T, C) each camera's share of the 1-of-n hull's voxels that it alone calls background
+    (``auto`` only; else None)."""
 
 
 @dataclass
@@ -314,17 +316,65 @@ class Pipeline:
                      max_background=self.max_background(len(rig)))
 
     def max_background(self, num_cameras: int) -> int:
-        """``hull.max_background_views`` for a rig of this many cameras (``auto``: see the config)."""
+        """The ``max_background`` the carve runs with: ``hull.max_background_views``, or for ``auto``
+        1 with 4 or more cameras (three views must still agree; then :meth:`carve_batch` keeps the
+        strict hull of every frame without a camera at fault), else 0."""
         m = self.config.hull.max_background_views
         if m == "auto":
-            return 1 if num_cameras >= AUTO_K_OF_N_CAMERAS else 0
+            return 1 if num_cameras >= 4 else 0
         return int(m)
+
+    def carve_batch(self, volume, capture, masks: torch.Tensor, idx: list[int], remember: bool = True):
+        """Carve one batch's masks in the volume (:meth:`~torchmocap.volume.VolumeTracker.carve`); with
+        ``hull.max_background_views: auto`` each carve overrules a camera at fault
+        (:meth:`_fault_check`) before the volume decides whether the subject touches its faces."""
+        auto = self.config.hull.max_background_views == "auto" and self.max_background(len(capture.rig)) > 0
+        info: dict[str, Any] = {}
+
+        def carve(grid):
+            carved = self.carve(masks, capture.rig, grid, frame_ids=idx)
+            if auto:
+                carved, info["faults"], info["consistency"] = self._fault_check(carved, masks, capture.rig, idx)
+            return carved
+
+        batch = volume.carve(carve, idx, remember=remember)
+        batch.faults = info.get("faults", {})
+        batch.consistency = info.get("consistency")
+        return batch
+
+    def _fault_check(self, carved, masks: torch.Tensor, rig: CameraRig, idx: list[int]):
+        """``hull.max_background_views: auto``: from each camera's vetoes of the 1-of-n hull, name a
+        camera at fault (it alone calls at least ``hull.fault_fraction`` of the hull background, at
+        least ``hull.fault_ratio`` times as much as any other camera, and at most half) and keep the 1-of-n hull
+        only in those frames; every other frame gets the strict hull (exactly the 0-of-n carve).
+
+        Returns:
+            the carved grid, frame -> (camera, share) of the frames at fault, and the (B, C) shares.
+        """
+        from .hull import camera_vetoes
+
+        h = self.config.hull
+        vetoes, strict = camera_vetoes(carved, masks.to(carved.occupancy.device), rig.to(self.device, self.dtype))
+        n = carved.occupancy.flatten(1).sum(1).clamp(min=1).to(torch.float64)
+        frac = vetoes.to(torch.float64) / n[:, None]  # (B, C)
+        top2 = frac.topk(min(2, frac.shape[1]), dim=1).values
+        second = top2[:, 1] if top2.shape[1] > 1 else torch.zeros_like(top2[:, 0])
+        # a camera that vetoes most of the 1-of-n hull disagrees with everything (or another camera
+        # constrains nothing, e.g. a covered one whose mask is all foreground): not a hole
+        fault = (top2[:, 0] >= h.fault_fraction) & (top2[:, 0] >= h.fault_ratio * second) & (top2[:, 0] <= 0.5)
+        occ = torch.where(fault[:, None, None, None].to(strict.device), carved.occupancy, strict)
+        names_ = list(rig.names)
+        faults = {idx[b]: (names_[int(frac[b].argmax())], float(frac[b].max()))
+                  for b in torch.nonzero(fault).flatten().tolist()}
+        return carved.with_occupancy(occ, occ.flatten(1).any(1), carved.warnings), faults, frac.cpu()
 
     def carved_batches(self, capture, indices: np.ndarray | None = None, state=None):
         """Silhouettes and hulls of the selected frames, batch by batch, in volumes that follow the
         subject: yields ``(frames, masks, batch)`` with the capture frame indices (list), the
         (B, C, H, W) bool masks and a :class:`~torchmocap.volume.CarvedBatch` (``batch.carved`` the
-        carved grid, ``batch.cut`` the frames the volume still cuts). ``self.last_volume`` is the
+        carved grid, ``batch.cut`` the frames the volume still cuts, and with
+        ``hull.max_background_views: auto`` ``batch.faults`` (frame -> (camera, share of the hull it
+        alone vetoes)) and ``batch.consistency`` (B, C) those shares). ``self.last_volume`` is the
         :class:`~torchmocap.volume.VolumeTracker` (its ``summary()`` goes into report.json)."""
         indices = self.frame_indices(capture) if indices is None else np.asarray(indices)
         t0 = time.perf_counter()
@@ -340,7 +390,7 @@ class Pipeline:
             masks = self.silhouettes(capture, idx, state)
             self._tic("silhouettes", t0)
             t0 = time.perf_counter()
-            batch = volume.carve(lambda g: self.carve(masks, capture.rig, g, frame_ids=idx), idx)
+            batch = self.carve_batch(volume, capture, masks, idx)
             self._tic("hull", t0)
             yield idx, masks, batch
 
@@ -354,6 +404,7 @@ class Pipeline:
         self._tic("silhouettes", t0)
         rig = capture.rig
         pts, nrm, lens, stats, small, small_sizes, rays, cut = [], [], [], [], [], None, [], {}
+        faults, consistency = {}, []
         warnings: list[str] = []
         n_rays = self.config.hull.contour_rays
         if n_rays > 0:
@@ -367,6 +418,9 @@ class Pipeline:
             t0 = time.perf_counter()
             carved, grid = batch.carved, batch.carved
             cut.update(batch.cut)
+            faults.update(batch.faults)
+            if batch.consistency is not None:
+                consistency.append(batch.consistency)
             sp = surface_points(carved, max_points=self.config.hull.max_surface_points, dtype=self.dtype)
             if self.config.hull.surface_offset:
                 # boundary-voxel centres lie on average half a voxel inside the carved surface
@@ -420,7 +474,8 @@ class Pipeline:
                             cat("center"), cat("bbox_min"), cat("bbox_max"), valid,
                             torch.cat(small), small_sizes, indices, warnings, landmarks, rays or None,
                             silhouette_method=state.method, cameras=list(capture.cameras),
-                            capture=str(capture.folder), cut=cut)
+                            capture=str(capture.folder), cut=cut, faults=faults,
+                            consistency=torch.cat(consistency) if len(consistency) == len(stats) and consistency else None)
 
     # ------------------------------------------------------------------ body model
     def select_model(self, hulls: HullSequence):
@@ -805,7 +860,7 @@ class Pipeline:
         from .quality import frame_flags, summarize_flags
 
         flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality,
-                            hull_cut=hulls.cut)
+                            hull_cut=hulls.cut, mask_faults=hulls.faults)
         if flags:
             warnings.append(f"flagged frames: {summarize_flags(flags, len(indices))}; see frame_flags in report.json")
         self._refuse_unmatched(flags, len(indices), iou, capture)
@@ -827,6 +882,8 @@ class Pipeline:
             "hull": {"volume_m3": hulls.volume.cpu().numpy().tolist(), "top_m": hulls.top.cpu().numpy().tolist(),
                      "surface_points": hulls.lengths.cpu().numpy().tolist()},
             "silhouette_iou": {c: iou[:, k].tolist() for k, c in enumerate(capture.cameras)},
+            "mask_consistency": None if hulls.consistency is None else
+            {c: [round(float(x), 4) for x in hulls.consistency[:, k]] for k, c in enumerate(capture.cameras)},
             "silhouette_iou_mean": {c: float(np.nanmean(iou[:, k])) if np.isfinite(iou[:, k]).any() else None
                                     for k, c in enumerate(capture.cameras)},
             **reproj,

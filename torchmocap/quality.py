@@ -7,13 +7,16 @@ measured and returns one record per problem::
     {"frame": 12, "camera": "cam03", "check": "iou", "reason": "silhouette IoU 0.41 in cam03 (its median 0.93)"}
 
 (``camera`` is None when no single camera is to blame; ``check`` is one of ``not_tracked``,
-``hull_cut``, ``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
+``hull_cut``, ``mask_fault``, ``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
 :class:`QualityConfig` (the run config's ``quality`` node):
 
 - **not tracked**: the tracker or the hull stage gave up on the frame (empty hull, too few
   points, a diverging fit);
 - **hull cut**: the carving volume still cuts the subject off at one of its faces after it grew
   (:mod:`torchmocap.volume`): the hull lacks a head, a hand or the feet;
+- **mask fault**: one camera's mask alone called much of the hull background (a hole, a shirt the
+  colour of the wall in that view), so the hull overruled it (``hull.max_background_views: auto``);
+  names the camera;
 - **silhouette IoU** of the posed model against one camera's mask, far below that camera's
   usual value (a camera covered, a late video, a second person) or below an absolute floor in
   every camera (the model does not match the masks at all);
@@ -93,6 +96,7 @@ def frame_flags(
     config: QualityConfig | None = None,
     not_tracked: dict[int, str] | None = None,
     hull_cut: dict[int, Sequence[str]] | None = None,
+    mask_faults: dict[int, tuple[str, float]] | None = None,
 ) -> list[dict[str, Any]]:
     """The flags of a tracked run (see the module), sorted by frame.
 
@@ -108,6 +112,8 @@ def frame_flags(
         not_tracked: frame index (position in ``frames``) -> why it was not tracked, optional.
         hull_cut: capture frame -> the faces of the carving volume that cut the subject off
             (:attr:`torchmocap.pipeline.HullSequence.cut`), optional.
+        mask_faults: capture frame -> (camera, share of the hull it alone called background), the
+            frames whose hull overruled one camera (:attr:`torchmocap.pipeline.HullSequence.faults`).
 
     Returns:
         ``[{"frame", "camera", "check", "reason"}, ...]``.
@@ -119,6 +125,9 @@ def frame_flags(
         _flag(out, frames[t], "not_tracked", "not tracked" + (f": {not_tracked[t]}" if not_tracked and t in not_tracked else ""))
     for f, faces in sorted((hull_cut or {}).items()):
         _flag(out, f, "hull_cut", f"the carving volume cuts the subject off at its {', '.join(faces)} face(s)")
+    for f, (cam, share) in sorted((mask_faults or {}).items()):
+        _flag(out, f, "mask_fault", f"{cam}'s mask alone calls {100 * share:.0f}% of the hull background (a hole, "
+                                    "a missed body part or a wrong mask); the hull kept those voxels", cam)
     _iou_flags(out, frames, valid, np.asarray(iou, dtype=float), cameras, q)
     _angle_flags(out, frames, valid, angles, q)
     _jump_flags(out, frames, valid, np.asarray(joint_centers, dtype=float), np.asarray(times, dtype=float), q)

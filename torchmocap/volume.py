@@ -23,7 +23,7 @@ Convention: world frame Z up, metres, floor z = 0; boxes are ``(lo (3,), hi (3,)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -130,11 +130,16 @@ class CarvedBatch:
         cut: frame (capture index) -> the faces (of :data:`FACE_NAMES`) at which the subject is still
             cut off, for the frames where growing the box did not help.
         regrown: how many times the batch was carved again in a larger box.
+        faults: frame -> (camera, share of the hull it alone calls background) for frames whose
+            hull kept what one camera at fault vetoed (set by the pipeline's fault check).
+        consistency: (B, C) each camera's share of vetoed hull voxels, or None.
     """
 
     carved: VoxelGrid
     cut: dict[int, list[str]] = field(default_factory=dict)
     regrown: int = 0
+    faults: dict[int, tuple[str, float]] = field(default_factory=dict)
+    consistency: Optional[torch.Tensor] = None
 
 
 class VolumeTracker:
