@@ -23,6 +23,8 @@ silhouettes:
   median_frames: 25
   mediapipe_threshold: 0.5
   mediapipe_complexity: 1
+  colour_model: false
+  colour_model_floor_radius: 3.0
 hull:
   voxel_size: 0.01
   bounds: null

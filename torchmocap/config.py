@@ -47,6 +47,15 @@ class SilhouetteConfig:
     """Person probability above which a pixel is foreground (learned segmenter)."""
     mediapipe_complexity: int = 1
     """BlazePose model complexity 0, 1 or 2 (learned segmenter)."""
+    colour_model: bool = False
+    """``plate`` / ``median``: re-decide a band around each mask with a colour model of the subject
+    and a graph cut (:mod:`torchmocap.colour_model`), so that clothing the colour of the wall
+    behind it stays the subject; floor shadows within ``colour_model_floor_radius`` of the origin
+    stay background. Off by default: anything near the subject that differs from the plate and
+    does not reach past the band (a wall shadow, a lighting change) is added to the subject
+    (docs/silhouettes.md has the measurements)."""
+    colour_model_floor_radius: float = 3.0
+    """Metres around the origin where the floor may carry the subject's shadow (colour model)."""
 
 
 @dataclass

@@ -226,6 +226,10 @@ class Pipeline:
 
         method = self.silhouette_method(capture)
         state = SilhouetteStage(method, self._silhouette_params())
+        if method in ("plate", "median") and self.config.silhouettes.colour_model:
+            from .colour_model import floor_mask
+
+            state.floor = floor_mask(capture.rig, self.config.silhouettes.colour_model_floor_radius)
         if method == "plate":
             state.plate = capture.background().to(self.device)
         elif method == "median":
@@ -253,7 +257,15 @@ class Pipeline:
             frames = capture.read_frames(list(indices))
         frames = frames.to(self.device)
         if method in ("plate", "median"):
-            return subtract_background(frames, state.plate, state.params)
+            if state.floor is None:
+                return subtract_background(frames, state.plate, state.params)
+            from .colour_model import refine_with_colour_model
+
+            # every component kept before the colour model: a lost torso no longer joins the head
+            # and the forearms to the legs, and the component rule would drop them
+            raw = subtract_background(frames, state.plate, state.params, component_ratio=0.0)
+            return clean_masks(refine_with_colour_model(frames, state.plate, raw, shadow_mask=state.floor.to(raw.device)),
+                               state.params)
         masks = state.segmenter(frames)
         lm = state.segmenter.last_landmarks
         for b, i in enumerate(indices):

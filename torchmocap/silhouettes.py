@@ -193,6 +193,8 @@ class SilhouetteStage:
         segmenter: the :class:`MediaPipeSegmenter` (``mediapipe``), else None.
         landmarks: capture frame -> (pixels (C, 33, 2), visibility (C, 33)), the segmenter's body
             landmarks of the frames cut so far (``mediapipe``; empty otherwise).
+        floor: (C, H, W) bool, the pixels that see the floor, where the colour model lets shadows
+            fall (``silhouettes.colour_model``), else None.
     """
 
     method: str
@@ -200,6 +202,7 @@ class SilhouetteStage:
     plate: Optional[torch.Tensor] = None
     segmenter: Any = None
     landmarks: dict = field(default_factory=dict)
+    floor: Optional[torch.Tensor] = None
 
 def _params(params: SilhouetteParams | None, overrides: dict) -> SilhouetteParams:
     params = SilhouetteParams() if params is None else params
