@@ -621,16 +621,27 @@ def test_fit_phenotype_reaches_a_stature_and_volume(repo):
     assert mesh.volume == pytest.approx(target_v, rel=0.03)
 
 
+def test_hull_volume_factor_by_camera_count():
+    from torchmocap.body.repository import HULL_VOLUME_FACTORS, hull_volume_factor
+
+    assert hull_volume_factor(8) == HULL_VOLUME_FACTORS[8] and hull_volume_factor(12) == HULL_VOLUME_FACTORS[8]
+    assert hull_volume_factor(2) == HULL_VOLUME_FACTORS[4]
+    f5, f6, f4 = hull_volume_factor(5)[0], HULL_VOLUME_FACTORS[6][0], HULL_VOLUME_FACTORS[4][0]
+    assert f5 == pytest.approx((f4 + f6) / 2)
+    assert HULL_VOLUME_FACTORS[4][0] > HULL_VOLUME_FACTORS[6][0] > HULL_VOLUME_FACTORS[8][0] > 1
+
+
 @pytest.mark.parametrize("i", [0, 37, 64, 119])
 def test_select_from_a_carved_hull(repo, i):
     """Carve the visual hull of a posed repository model from 8 rendered views, then select.
 
     The hull is a superset of the body (phantom volume between the legs and arms, voxel
-    quantisation), so its volume is divided by the pipeline's default ``hull_volume_factor``
-    before matching; the model itself or one of its grid neighbours must come back.
+    quantisation), so its volume is divided by the pipeline's 8-camera ``hull_volume_factor``
+    (``auto``: :func:`hull_volume_factor`) before matching; the model itself or one of its grid
+    neighbours must come back.
     """
     from torchmocap.cameras import ring_rig
-    from torchmocap.config import BodyConfig
+    from torchmocap.body.repository import hull_volume_factor
     from torchmocap.hull import VoxelGrid, carve_coarse_to_fine, hull_stats
     from torchmocap.render import render_masks
     from torchmocap.utils import torch_threads
@@ -652,7 +663,7 @@ def test_select_from_a_carved_hull(repo, i):
         carved = carve_coarse_to_fine(masks, rig, VoxelGrid.from_bounds(lo, hi, 0.01), min_views=2)
     st = hull_stats(carved)
     assert bool(st.valid[0])
-    volume = float(st.volume[0]) / BodyConfig().hull_volume_factor
+    volume = float(st.volume[0]) / hull_volume_factor(8)[0]
     assert float(st.volume[0]) >= 0.95 * float(trimesh.Trimesh(v.numpy(), m.faces.numpy()).volume)
     idx, _ = repo.select(float(st.top[0]), volume, sex=m.sex)
     # Stature and volume cannot tell weight from muscle (one step more muscle and one step less

@@ -146,11 +146,16 @@ class BodyConfig:
     segment (0 = the whole surface). With rigid points (``track.terms.skinning: false``) a high
     value keeps the skin that blends between segments out, for the soft joints to absorb; with
     skinning the blended skin is modelled (measurements: docs/tracking.md)."""
-    hull_volume_factor: float = 1.15
-    """The hull's volume is divided by this before matching it to model volumes. A visual hull
-    over-estimates the body, more with fewer cameras and coarser voxels: 8 ring cameras and 1 cm
-    voxels gave 1.12-1.20 on standing repository bodies (tests/test_body.py); the 4-camera
-    Pose2Sim demo uses 1.3."""
+    hull_volume_factor: Any = 1.15
+    """The hull's volume is divided by this before matching it to model volumes: a visual hull
+    over-estimates the body, more with fewer cameras. ``auto``: by camera count from
+    :data:`torchmocap.body.repository.HULL_VOLUME_FACTORS` (measured on exact masks of repository
+    bodies, ``scripts/hull_volume_factors.py``: 4 cameras 1.57 ± 0.19, 6 1.23 ± 0.08, 8 1.13 ±
+    0.05; docs/hull_volume_factors.md). Not the default: on the 4-camera demo (a heavy 1.92 m
+    man, plate masks, true ratio 1.45) ``auto`` corrected the volume to -8 % and picked a lighter
+    neighbour (41.1 -> 51.8 mm). report.json's model entry always gives the camera-count
+    estimate and its ± 1 SD band (``hull_volume_for_cameras``). The 4-camera Pose2Sim demo uses
+    1.45."""
 
 
 @dataclass
@@ -343,6 +348,9 @@ def validate(cfg: RunConfig) -> None:
     mb = cfg.hull.max_background_views
     if mb != "auto" and (isinstance(mb, bool) or not isinstance(mb, int) or mb < 0):
         raise ConfigError(f"config key 'hull.max_background_views': expected 'auto' or an integer >= 0, got {mb!r}")
+    hf = cfg.body.hull_volume_factor
+    if hf != "auto" and (isinstance(hf, bool) or not isinstance(hf, (int, float)) or not hf > 0):
+        raise ConfigError(f"config key 'body.hull_volume_factor': expected 'auto' or a positive number, got {hf!r}")
     if len(cfg.hull.max_extent) != 3 or min(cfg.hull.max_extent) <= 0:
         raise ConfigError(f"config key 'hull.max_extent': expected 3 positive sizes (x, y, z) in metres, "
                           f"got {list(cfg.hull.max_extent)}")

@@ -495,7 +495,8 @@ class Pipeline:
 
         Stature and volume are medians over the first ``body.select_frames`` valid frames. The
         visual hull is a superset of the body (more so with few cameras); its volume is divided by
-        ``body.hull_volume_factor`` before matching (see docs/pipeline.md).
+        ``body.hull_volume_factor`` (``auto``: by camera count, with a ± 1 SD band in the report)
+        before matching (docs/hull_volume_factors.md).
         """
         b = self.config.body
         info: dict[str, Any] = {}
@@ -511,10 +512,19 @@ class Pipeline:
             repo = self.repository
             first = np.nonzero(v)[0][: b.select_frames]
             stature = float(np.median(hulls.top.cpu().numpy()[first]))
-            volume = float(np.median(hulls.volume.cpu().numpy()[first])) / b.hull_volume_factor
+            raw = float(np.median(hulls.volume.cpu().numpy()[first]))
+            from .body.repository import hull_volume_factor
+
+            f_cam, sd = hull_volume_factor(len(hulls.cameras or []) or 8)  # measured for this camera count
+            factor = f_cam if b.hull_volume_factor == "auto" else float(b.hull_volume_factor)
+            volume = raw / factor
             ids, dist = repo.select(stature, volume, sex=b.sex, k=min(5, len(repo)))
             idx = int(ids[0])
-            info.update(hull_stature=stature, hull_volume_corrected=volume,
+            tops = hulls.top.cpu().numpy()[first]
+            info.update(hull_stature=stature, hull_stature_range=[float(tops.min()), float(tops.max())],
+                        hull_volume=raw, hull_volume_factor=factor, hull_volume_corrected=volume,
+                        hull_volume_for_cameras=raw / f_cam,
+                        hull_volume_for_cameras_band=[raw / (f_cam + sd), raw / max(f_cam - sd, 1.0)],
                         candidates=[int(i) for i in ids], distances=[float(d) for d in dist], selected=idx)
         model = repo.model(idx, dtype=self.dtype, device=self.device)
         info.update(name=model.name, stature=float(model.stature), volume=float(model.volume), sex=model.sex)

@@ -31,6 +31,26 @@ DEFAULT_PATH = Path(__file__).resolve().parents[1] / "data" / "repository.npz"
 _SEXES = ("male", "female")
 
 
+#: The visual hull's volume over the body's, (mean, SD) by camera count: rings of cameras at 1.0 and
+#: 2.2 m, 4 m from the subject, 1 cm strict carve of exact masks, 8 repository bodies in three poses
+#: at three headings (``scripts/hull_volume_factors.py``; its held-out bodies: mean corrected error
+#: +2.6 / +1.4 / +0.8 %, worst single frame 26 / 17 / 9 % with 4 / 6 / 8 cameras).
+HULL_VOLUME_FACTORS: dict[int, tuple[float, float]] = {4: (1.5746, 0.1884), 6: (1.2324, 0.0791), 8: (1.1297, 0.0473)}
+
+
+def hull_volume_factor(num_cameras: int) -> tuple[float, float]:
+    """(factor, SD) of :data:`HULL_VOLUME_FACTORS` for a camera count, linear in between, the
+    nearest measured count outside (fewer than 4 cameras hold even more phantom volume)."""
+    ks = sorted(HULL_VOLUME_FACTORS)
+    c = min(max(int(num_cameras), ks[0]), ks[-1])
+    for a, b in zip(ks[:-1], ks[1:]):
+        if a <= c <= b:
+            w = (c - a) / (b - a)
+            fa, fb = HULL_VOLUME_FACTORS[a], HULL_VOLUME_FACTORS[b]
+            return fa[0] + w * (fb[0] - fa[0]), fa[1] + w * (fb[1] - fa[1])
+    return HULL_VOLUME_FACTORS[c]
+
+
 @dataclass
 class Repository:
     """All models of the repository as numpy arrays (M models, V vertices).
