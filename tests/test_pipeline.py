@@ -349,6 +349,26 @@ def test_iou_masks_keep_each_cameras_field_of_view(width):
     assert iou >= 0.98, iou
 
 
+def test_auto_silhouettes_use_the_learned_segmenter_when_installed(capture, tmp_path, monkeypatch):
+    """silhouettes.method=auto on a capture without masks or plates: the temporal median without the
+    mediapipe extra, the learned segmenter with it; masks and plates come first either way."""
+    import shutil
+
+    import torchmocap.pipeline as pl
+    from torchmocap.config import load_config
+
+    bare = tmp_path / "bare"
+    shutil.copytree(capture, bare)
+    shutil.rmtree(bare / "background")
+    p = pl.Pipeline(load_config(None, []), progress=False)
+    for installed, expect in ((False, "median"), (True, "mediapipe")):
+        monkeypatch.setattr(pl, "_mediapipe_installed", lambda: installed)
+        assert p.silhouette_method(p.open_capture(bare)) == expect
+        assert p.silhouette_method(p.open_capture(capture)) == "plate"
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # an import that fails: not installed
+    assert pl._mediapipe_installed() is False
+
+
 def test_hull_warnings_name_the_capture_frames(capture):
     """A fixed carving volume that cuts the subject's head off: every frame's hull touches the top
     face, and the hull sequence names frames 2..5 of the capture (``start=2``) as cut at +z, although

@@ -37,7 +37,8 @@ class CaptureConfig:
 class SilhouetteConfig:
     method: str = "auto"
     """auto | masks | plate | median | mediapipe. auto: the capture's silhouettes/ if present, else
-    its background plates if present, else a temporal-median plate."""
+    its background plates if present, else the learned segmenter if its extra is installed, else a
+    temporal-median plate (report.json's ``silhouette_method`` says which)."""
     params: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`torchmocap.silhouettes.SilhouetteParams` fields (thresholds, morphology,
     components), e.g. ``silhouettes.params.intensity_threshold=0.12``."""

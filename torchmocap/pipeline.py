@@ -113,6 +113,16 @@ class RunResult:
     ``joint_centers`` are the midpoints of ``soft_poses``' two predictions of each."""
 
 
+def _mediapipe_installed() -> bool:
+    """Whether the learned segmenter's extra is installed (found, not imported)."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("mediapipe") is not None
+    except (ImportError, ValueError, AttributeError):  # e.g. sys.modules["mediapipe"] = None
+        return False
+
+
 def _dtype(name: str) -> torch.dtype:
     return {"float32": torch.float32, "float64": torch.float64}[name]
 
@@ -204,7 +214,7 @@ class Pipeline:
                 return "masks"
             if capture.has_background:
                 return "plate"
-            return "median"
+            return "mediapipe" if _mediapipe_installed() else "median"
         if m == "masks" and not capture.has_masks:
             raise ConfigError(f"silhouettes.method=masks but {capture.folder} has no silhouettes/ folder")
         if m == "plate" and not capture.has_background:
@@ -777,8 +787,9 @@ class Pipeline:
         hint = {
             "median": ("the capture has no background/ plates, so the masks came from a temporal-median "
                        "background, which fails when the subject stays in place or others move; install the "
-                       "learned segmenter (pip install -e \".[mediapipe]\", see the README) and set "
-                       "silhouettes.method=mediapipe, or add background/ plates or silhouettes/ masks"),
+                       "learned segmenter (pip install -e \".[mediapipe]\", see the README), which "
+                       "silhouettes.method=auto then uses, or set silhouettes.method=mediapipe; or add background/ "
+                       "plates or silhouettes/ masks"),
             "plate": "check the background/ plates (taken with the same camera settings, nobody in view)",
             "masks": "check the silhouettes/ masks (non-zero = the person)",
             "mediapipe": "check the masks in report.md's IoU plot and the calibration (torchmocap calib show)",
