@@ -360,13 +360,14 @@ def test_auto_silhouettes_use_the_learned_segmenter_when_installed(capture, tmp_
     bare = tmp_path / "bare"
     shutil.copytree(capture, bare)
     shutil.rmtree(bare / "background")
+    real = pl._mediapipe_installed
     p = pl.Pipeline(load_config(None, []), progress=False)
     for installed, expect in ((False, "median"), (True, "mediapipe")):
         monkeypatch.setattr(pl, "_mediapipe_installed", lambda: installed)
         assert p.silhouette_method(p.open_capture(bare)) == expect
         assert p.silhouette_method(p.open_capture(capture)) == "plate"
     monkeypatch.setitem(sys.modules, "mediapipe", None)  # an import that fails: not installed
-    assert pl._mediapipe_installed() is False
+    assert real() is False
 
 
 def test_hull_warnings_name_the_capture_frames(capture):
