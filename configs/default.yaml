@@ -42,6 +42,7 @@ hull:
   coarse_voxel_size: 0.05
   coarse_min_views: null
   coarse_frames: 5
+  coarse_every: 30
   margin: 0.25
   contour_rays: 400
 body:

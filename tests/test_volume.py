@@ -1,8 +1,9 @@
 """Carving volumes that follow the subject (torchmocap.volume), on exact masks of analytic shapes.
 
 A "walker" is a vertical cylinder (r = 0.18 m) standing on the floor that walks 3.2 m along x and
-grows from 1.6 to 2.4 m tall (a jump with the arms up), seen by 8 ring cameras. The old volume, one
-box for the whole trial clipped to 2.5 x 2.5 x 2.2 m, cut its head and its ends of the walk off.
+rises from 1.6 to 2.4 m tall and back (a jump with the arms up), seen by 8 ring cameras. The old
+volume, one box for the whole trial clipped to 2.5 x 2.5 x 2.2 m, cut its head and its ends of the
+walk off.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from torchmocap.volume import VolumeTracker, camera_region, coarse_boxes, subjec
 
 T = 10
 X = np.linspace(-1.6, 1.6, T)
-TOP = np.linspace(1.6, 2.4, T)
+TOP = 1.6 + 0.8 * np.sin(np.pi * np.arange(T) / (T - 1))
 VOXEL = 0.04
 
 
@@ -49,9 +50,9 @@ def _axis_inside(carved: VoxelGrid, b: int, shape: Cylinder) -> float:
 def _carve_all(tracker, rig, masks, batch=3):
     out = []
     for s in range(0, T, batch):
-        idx = list(range(s, min(T, s + batch)))
-        res = tracker.carve(lambda g: carve_coarse_to_fine(masks[idx], rig, g, min_views=2), idx)
-        out.append((idx, res))
+        for idx in tracker.split(list(range(s, min(T, s + batch)))):
+            res = tracker.carve(lambda g: carve_coarse_to_fine(masks[idx], rig, g, min_views=2), idx)
+            out.append((idx, res))
     return out
 
 
@@ -70,7 +71,7 @@ def test_a_long_walk_and_a_jump_are_never_cut(walk):
         for b, t in enumerate(idx):
             assert _axis_inside(res.carved, b, shapes[t]) == 1.0, t
             assert not bool(subject_faces(res.carved.occupancy[b:b + 1])[0, [0, 1, 2, 3, 5]].any())  # -z: the floor
-    assert grew >= 1  # the subject outgrew a seed box at least once (it rises 0.8 m)
+    assert grew >= 1  # the subject outgrew a seed box (interpolated between frames 0 and 9, it rises 0.8 m)
     s = tracker.summary()
     assert s["subject_bounds_min"][0] < X[0] - 0.1 and s["subject_bounds_max"][0] > X[-1] + 0.1
     assert s["subject_bounds_max"][2] >= TOP[-1] - VOXEL
@@ -90,7 +91,26 @@ def test_a_fixed_volume_that_cuts_the_subject_is_reported(walk):
     assert empty == {t for t in range(T) if abs(X[t]) - 0.18 > 1.25}
     expect = {t for t in range(T) if t not in empty and (abs(X[t]) + 0.18 > 1.25 or TOP[t] > 2.2)}
     assert set(cut) == expect and len(expect) >= 3
-    assert cut[1] == ["-x"] and "+z" in cut[T - 2] and "+x" in cut[T - 2]
+    assert cut[1] == ["-x"] and cut[T - 2] == ["+x"] and cut[T // 2] == ["+z"]
+
+
+def test_a_batch_that_covers_too_much_ground_is_split(walk):
+    """All 10 frames in one batch span 3.2 m + margins: more than a 3 m box; the batch is cut into
+    runs of consecutive frames whose boxes fit, and none of them is cut."""
+    rig, shapes, masks = walk
+    region = camera_region(rig, 3.0)
+    pick = list(range(0, T, 3))
+    boxes = coarse_boxes(masks[pick], rig, region, 0.1, 6)
+    tracker = VolumeTracker(VOXEL, 0.25, [3.0, 3.0, 3.0], region, coarse=dict(zip(pick, boxes)))
+    runs = tracker.split(list(range(T)))
+    assert len(runs) >= 2 and sum(runs, []) == list(range(T))
+    for idx in runs:
+        g = tracker.box(idx)
+        assert (np.array(g.bounds_max) - np.array(g.bounds_min) <= 3.0 + VOXEL).all()
+        res = tracker.carve(lambda g: carve_coarse_to_fine(masks[idx], rig, g, min_views=2), idx)
+        assert res.cut == {}
+        for b, t in enumerate(idx):
+            assert _axis_inside(res.carved, b, shapes[t]) == 1.0, t
 
 
 def test_the_floor_is_inside_every_box_and_phantoms_do_not_grow_it(walk):

@@ -117,7 +117,10 @@ class HullConfig:
     """Views needed by the coarse pass (None: C - C // 4, e.g. 3 of 4, 6 of 8): over the whole
     cameras' region, voxels seen by only two cameras form phantom blobs larger than the subject."""
     coarse_frames: int = 5
-    """Evenly spaced frames carved by the coarse first pass."""
+    """Evenly spaced frames carved by the coarse first pass (at least; see ``coarse_every``)."""
+    coarse_every: int = 30
+    """The coarse pass also carves at least one frame every this many frames: each batch's volume
+    is interpolated between the coarse boxes around it (:mod:`torchmocap.volume`)."""
     margin: float = 0.25
     """Padding (m) around the subject's box (the coarse pass's, then the previous batch's), and the
     step by which a volume grows where the subject touches its faces."""
@@ -342,6 +345,8 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"config key 'calibration.refine_frames' must be >= 1, got {cfg.calibration.refine_frames}")
     if cfg.calibration.refine_prior <= 0:
         raise ConfigError(f"config key 'calibration.refine_prior' must be positive, got {cfg.calibration.refine_prior}")
+    if cfg.hull.coarse_every < 1 or cfg.hull.coarse_frames < 1:
+        raise ConfigError("config keys 'hull.coarse_frames' and 'hull.coarse_every' must be >= 1")
     if cfg.batch_size < 1:
         raise ConfigError(f"config key 'batch_size' must be >= 1, got {cfg.batch_size}")
     if cfg.hull.bounds is not None and len(cfg.hull.bounds) != 6:

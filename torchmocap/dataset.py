@@ -75,7 +75,7 @@ class CaptureFrames(Dataset):
         k, f = self.index[i]
         cap = self._caps[k]
         masks = self.pipeline.silhouettes(cap, [f], self._state[k])
-        carved = self.pipeline.carve_batch(self._grids[k], cap, masks, [f], remember=False).carved
+        carved = self.pipeline.carve_batch(self._grids[k], cap, masks, [f]).carved
         sp = surface_points(carved, max_points=self.config.hull.max_surface_points, dtype=self.pipeline.dtype)
         n = int(sp.lengths[0])
         item = {"capture": k, "frame": f, "masks": masks[0], "points": sp.points[0, :n],

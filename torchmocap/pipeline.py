@@ -306,7 +306,7 @@ class Pipeline:
             return VolumeTracker(h.voxel_size, h.margin, h.max_extent, region, fixed=(b[:3], b[3:])), []
         indices = self.frame_indices(capture) if indices is None else np.asarray(indices)
         state = state or self.prepare_silhouettes(capture, indices)
-        n = min(len(indices), h.coarse_frames)
+        n = min(len(indices), max(h.coarse_frames, math.ceil(len(indices) / h.coarse_every) + 1))
         pick = indices[np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))].tolist()
         if state.method == "mediapipe":
             from .silhouettes import MediaPipeSegmenter, clean_masks
@@ -346,7 +346,7 @@ class Pipeline:
             return 1 if num_cameras >= 4 else 0
         return int(m)
 
-    def carve_batch(self, volume, capture, masks: torch.Tensor, idx: list[int], remember: bool = True):
+    def carve_batch(self, volume, capture, masks: torch.Tensor, idx: list[int]):
         """Carve one batch's masks in the volume (:meth:`~torchmocap.volume.VolumeTracker.carve`); with
         ``hull.max_background_views: auto`` each carve overrules a camera at fault
         (:meth:`_fault_check`) before the volume decides whether the subject touches its faces."""
@@ -359,7 +359,7 @@ class Pipeline:
                 carved, info["faults"], info["consistency"] = self._fault_check(carved, masks, capture.rig, idx)
             return carved
 
-        batch = volume.carve(carve, idx, remember=remember)
+        batch = volume.carve(carve, idx)
         batch.faults = info.get("faults", {})
         batch.consistency = info.get("consistency")
         return batch
@@ -407,14 +407,17 @@ class Pipeline:
         self.volume_warnings = warnings
         bs = self.config.batch_size
         for s in range(0, len(indices), bs):
-            idx = indices[s:s + bs].tolist()
+            batch_idx = indices[s:s + bs].tolist()
             t0 = time.perf_counter()
-            masks = self.silhouettes(capture, idx, state)
+            batch_masks = self.silhouettes(capture, batch_idx, state)
             self._tic("silhouettes", t0)
-            t0 = time.perf_counter()
-            batch = self.carve_batch(volume, capture, masks, idx)
-            self._tic("hull", t0)
-            yield idx, masks, batch
+            pos = {f: k for k, f in enumerate(batch_idx)}
+            for idx in volume.split(batch_idx):  # runs whose boxes fit hull.max_extent
+                masks = batch_masks[[pos[f] for f in idx]] if len(idx) < len(batch_idx) else batch_masks
+                t0 = time.perf_counter()
+                batch = self.carve_batch(volume, capture, masks, idx)
+                self._tic("hull", t0)
+                yield idx, masks, batch
 
     def hulls(self, capture, indices: np.ndarray | None = None) -> HullSequence:
         """Silhouettes and hulls of every selected frame, streamed by batches."""

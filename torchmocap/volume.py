@@ -3,13 +3,15 @@
 One box for a whole trial, clipped to a maximum size, cut off the head of a jumping subject and the
 soles of a long walk's feet. Instead (:class:`VolumeTracker`):
 
-1. **A coarse pass** (:func:`coarse_boxes`) carves a few evenly spaced frames at
+1. **A coarse pass** (:func:`coarse_boxes`) carves evenly spaced frames (``hull.coarse_frames``,
+   and at least one every ``hull.coarse_every`` frames) at
    ``hull.coarse_voxel_size`` over the cameras' region (:func:`camera_region`) and keeps each
    frame's largest connected blob: where the subject is at those moments.
-2. **Per batch**, the box is the union of the subject's box in the previous batch's last frame (a
-   tracked box: the fine hull's largest blob) and the coarse boxes of the frames inside the batch
-   (the nearest coarse frame for a first batch without one), padded by ``hull.margin``. The floor
-   (z = 0) is always inside.
+2. **Per batch**, the box is the union of the batch's frames' boxes, each interpolated linearly
+   between the coarse boxes of the coarse frames around it, padded by ``hull.margin``; a batch whose
+   box would exceed ``hull.max_extent`` (a fast subject) is split into shorter runs
+   (:meth:`VolumeTracker.split`). The floor (z = 0) is always inside. (A box seeded by the fine
+   hull of the previous batch grew with the phantom blobs that stick to a 4-camera hull.)
 3. **Grow and re-carve**: a batch whose subject (the largest blob of a frame's hull, not a phantom
    blob elsewhere) touches a face of its box is carved again with that face moved out by
    ``hull.margin``, up to ``hull.max_extent`` per axis and the cameras' region. A frame still cut
@@ -109,18 +111,6 @@ def subject_faces(occupancy: torch.Tensor, pool: int = 3) -> torch.Tensor:
     return faces
 
 
-def _blob_box(carved: VoxelGrid, b: int, pool: int = 3) -> Box:
-    """The box of frame ``b``'s largest blob (labelled on the occupancy max-pooled by ``pool``, so
-    the box is rounded outwards to whole pooled cells)."""
-    o = carved.occupancy[b:b + 1].to(torch.float32).unsqueeze(1)
-    small = torch.nn.functional.max_pool3d(o, pool, stride=pool, ceil_mode=True)[0, 0] > 0
-    idx = np.argwhere(_largest_blob(small.cpu().numpy()))
-    lo = np.asarray(carved.bounds_min) + idx.min(0) * pool * carved.voxel_size
-    hi = np.minimum(np.asarray(carved.bounds_min) + (idx.max(0) + 1) * pool * carved.voxel_size,
-                    np.asarray(carved.bounds_max))
-    return lo.tolist(), hi.tolist()
-
-
 @dataclass
 class CarvedBatch:
     """One batch carved by :meth:`VolumeTracker.carve`.
@@ -165,28 +155,45 @@ class VolumeTracker:
         self.coarse = {int(k): v for k, v in (coarse or {}).items() if v is not None}
         self.fixed = fixed
         self.max_regrow = int(max_regrow)
-        self.previous: Box | None = None
         self.union: Box | None = None
         self.batches = 0
         self.regrown = 0
 
     # ------------------------------------------------------------------ boxes
+    def frame_box(self, frame: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The subject's box at a capture frame, interpolated linearly between the coarse boxes of
+        the coarse frames around it (the nearest one outside them); None without coarse boxes."""
+        if not self.coarse:
+            return None
+        keys = np.array(sorted(self.coarse))
+        f = float(frame)
+        if f <= keys[0] or f >= keys[-1]:
+            k = int(keys[0] if f <= keys[0] else keys[-1])
+            return np.asarray(self.coarse[k][0], np.float64), np.asarray(self.coarse[k][1], np.float64)
+        j = int(np.searchsorted(keys, f))
+        k0, k1 = int(keys[j - 1]), int(keys[j])
+        w = (f - k0) / (k1 - k0)
+        lo = (1 - w) * np.asarray(self.coarse[k0][0]) + w * np.asarray(self.coarse[k1][0])
+        hi = (1 - w) * np.asarray(self.coarse[k0][1]) + w * np.asarray(self.coarse[k1][1])
+        return lo, hi
+
     def _seed(self, frames: Sequence[int]) -> tuple[np.ndarray, np.ndarray] | None:
-        boxes = []
-        if self.previous is not None:
-            boxes.append(self.previous)
-        if self.coarse:
-            keys = np.array(sorted(self.coarse))
-            f0, f1 = min(frames), max(frames)
-            inside = keys[(keys >= f0) & (keys <= f1)]
-            if not len(inside) and self.previous is None:  # the nearest coarse frame
-                inside = keys[[int(np.argmin(np.abs(keys - (f0 + f1) / 2)))]]
-            boxes += [self.coarse[int(k)] for k in inside]
+        boxes = [b for b in (self.frame_box(f) for f in frames) if b is not None]
         if not boxes:
             return None
         lo = np.min([b[0] for b in boxes], axis=0) - self.margin
         hi = np.max([b[1] for b in boxes], axis=0) + self.margin
         return lo, hi
+
+    def split(self, frames: Sequence[int]) -> list[list[int]]:
+        """The batch cut into runs of consecutive frames whose seed boxes fit ``max_extent`` (a fast
+        subject covers more ground in one batch than one box may span)."""
+        frames = [int(f) for f in frames]
+        seed = None if self.fixed is not None else self._seed(frames)
+        if len(frames) < 2 or seed is None or bool(((seed[1] - seed[0]) <= self.max_extent + 1e-9).all()):
+            return [frames]
+        h = len(frames) // 2
+        return self.split(frames[:h]) + self.split(frames[h:])
 
     def _fit(self, lo: np.ndarray, hi: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Clip a box to the region and to ``max_extent`` around ``centre``; the floor stays inside."""
@@ -223,17 +230,11 @@ class VolumeTracker:
         return self._grid(lo, hi)
 
     # ------------------------------------------------------------------ carve
-    def carve(self, carve: Callable[[VoxelGrid], VoxelGrid], frames: Sequence[int],
-              remember: bool = True) -> CarvedBatch:
-        """Carve a batch (``carve(grid)`` carves its masks into ``grid``), growing the box while the
-        subject touches its faces; with ``remember`` (frames in order) the subject's box of the
-        batch's last frame seeds the next batch's box."""
+    def carve(self, carve: Callable[[VoxelGrid], VoxelGrid], frames: Sequence[int]) -> CarvedBatch:
+        """Carve a batch (``carve(grid)`` carves its masks into ``grid``; a batch from
+        :meth:`split`), growing the box while the subject touches its faces."""
         frames = [int(f) for f in frames]
-        saved = self.previous
-        if not remember:
-            self.previous = None
         grid = self.box(frames)
-        self.previous = saved
         carved = carve(grid)
         regrown = 0
         faces = subject_faces(carved.occupancy)
@@ -262,9 +263,6 @@ class VolumeTracker:
         if bool(v.any()):
             lo = st.bbox_min[v].amin(0).cpu().numpy()
             hi = st.bbox_max[v].amax(0).cpu().numpy()
-            if remember:
-                last = int(torch.nonzero(v).flatten()[-1])
-                self.previous = _blob_box(carved, last)
             if self.union is None:
                 self.union = (lo.tolist(), hi.tolist())
             else:
