@@ -75,7 +75,8 @@ def _sample(tex: torch.Tensor, x: torch.Tensor, y: torch.Tensor, x_range, y_rang
     return s[0, :, 0].T.reshape(*x.shape, tex.shape[0])
 
 
-def make_scene(rig: CameraRig, seed: int = 0, room_half: float = 6.0, checker: float = 0.5) -> Scene:
+def make_scene(rig: CameraRig, seed: int = 0, room_half: float = 6.0, checker: float = 0.5,
+               floor_gain: float = 1.0) -> Scene:
     """Background plates of a procedural room, consistent across cameras.
 
     The room is a square of side ``2 room_half`` centred on the origin with vertical walls.
@@ -88,6 +89,7 @@ def make_scene(rig: CameraRig, seed: int = 0, room_half: float = 6.0, checker: f
         seed: the texture seed (deterministic).
         room_half: half the room side, metres; the cameras should stand inside.
         checker: floor checker square size, metres.
+        floor_gain: the floor colour is multiplied by this (e.g. 0.35: a dark floor; 1: unchanged).
 
     Returns:
         a :class:`Scene` (float64 on the CPU).
@@ -126,6 +128,8 @@ def make_scene(rig: CameraRig, seed: int = 0, room_half: float = 6.0, checker: f
     fn = _sample(floor_noise, fx, fy, (-L, L), (-L, L))[..., 0]
     g = 0.42 + 0.16 * chk + 0.08 * (fn - 0.5)
     floor_rgb = torch.stack([g, g * 0.98, g * 0.94], -1)
+    if floor_gain != 1.0:
+        floor_rgb = floor_rgb * float(floor_gain)
     # wall colour: perimeter coordinate along the walls, height z
     wx, wy, wz = p_wall[..., 0], p_wall[..., 1], p_wall[..., 2]
     ang = torch.atan2(wy, wx)  # a continuous perimeter parameter

@@ -16,6 +16,11 @@ camera of a rig and writes a capture folder in the real layout, plus the ground 
     <out>/truth/segment_poses.npz       poses (T, S, 4, 4), local_rotations, root_translation,
                                         rest_frames, joints, vertex-free
     <out>/truth/angles.csv              frame,time,joint,flexion,adduction,rotation (degrees)
+    <out>/truth/masks/<cam>/000000.png  exact masks (optional, ``write_truth_masks``): never read
+                                        as silhouettes by the pipeline, for benchmarks of the cut
+
+The look (clothing colours and camouflage, texture, floor tone, a lighting change halfway) is
+an optional :class:`~torchmocap.synthetic.appearance.Appearance`.
 
 Convention:
     World Z up, metres, floor z = 0; the subject's rest pose faces +X. A truth joint is the rest
@@ -40,11 +45,13 @@ from .. import names, render
 from ..body import ArticulatedModel, load_repository
 from ..cameras import CameraRig, ring_rig
 from ..errors import ConfigError, ShapeError, check_shape
+from .appearance import Appearance, appearance_vertex_colors, background_mean_colors, relight
 from .motions import MOTIONS, Motion, get_motion, ground
 from .retarget import BVH_MOTIONS
 from .scene import background_plates, make_scene, render_frames
 
 __all__ = [
+    "Appearance",
     "NoiseOptions",
     "synthesize",
     "subject_with_own_chain",
@@ -512,6 +519,8 @@ def synthesize(
     light_dir: Sequence[float] = render.DEFAULT_LIGHT,
     render_dtype: torch.dtype | None = torch.float32,
     progress: bool = False,
+    appearance: Appearance | None = None,
+    write_truth_masks: bool = False,
 ) -> Path:
     """Render a subject performing a motion into a capture folder with ground truth.
 
@@ -527,12 +536,20 @@ def synthesize(
         light_dir: (3,) light travel direction.
         render_dtype: dtype of the rasterisation (None = the subject's dtype).
         progress: show a tqdm progress bar.
+        appearance: clothing colours (camouflage against the wall or floor), texture, floor
+            tone and a lighting change (:class:`~torchmocap.synthetic.appearance.Appearance`);
+            None: the default look (byte-identical to a capture written without it). Recorded
+            in ``subject.json`` (with the resolved colours) when given.
+        write_truth_masks: also write the exact masks (without segmentation errors) under
+            ``truth/masks/<cam>/``, which the pipeline never reads as silhouettes.
 
     Returns:
         the capture folder.
     """
     noise = noise or NoiseOptions()
     noise.validate()
+    if appearance is not None:
+        appearance.validate()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rig = rig.to(device=subject.vertices.device)
@@ -540,9 +557,14 @@ def synthesize(
         motion = ground(motion, subject)
     poses, truth = pose_sequence(subject, motion)
     body = clothed(subject, noise.clothing_m)
-    colors = render.segment_vertex_colors(body.labels)
     rdt = render_dtype or body.vertices.dtype
-    scene = make_scene(rig, seed=seed)
+    if appearance is None:
+        colors = render.segment_vertex_colors(body.labels)
+        scene = make_scene(rig, seed=seed)
+    else:
+        scene = make_scene(rig, seed=seed, floor_gain=appearance.floor_gain)
+        means = background_mean_colors(scene.plates, scene.floor_xy)
+        colors, resolved = appearance_vertex_colors(body.labels, appearance, means, seed=seed)
     rng = np.random.default_rng(int(seed))
 
     def noisy(img: np.ndarray) -> np.ndarray:
@@ -579,8 +601,12 @@ def synthesize(
             verts, faces, rig_r, scene, colors.to(rdt), light, shadow_strength=noise.shadow,
             cull_backfaces=cull,
         )
+        if appearance is not None and appearance.changes_light(t):
+            frames = relight(frames, appearance.light_change_gain)
         for c, name in enumerate(rig.names):
             _imwrite(out / "images" / name / f"{t:06d}.png", noisy(frames[c]))
+            if write_truth_masks:
+                _imwrite(out / "truth" / "masks" / name / f"{t:06d}.png", masks[c].astype(np.uint8) * 255)
             if write_masks:
                 m = segmentation_errors(masks[c], noise.seg_blobs, noise.seg_blob_radius, rng)
                 _imwrite(out / "silhouettes" / name / f"{t:06d}.png", m.astype(np.uint8) * 255)
@@ -615,6 +641,16 @@ def synthesize(
         "noise": asdict(noise),
         "facing": "+x at rest; left +y; z up",
     }
+    if appearance is not None:
+        info["appearance"] = {
+            **appearance.to_dict(),
+            "top_rgb": None if resolved["top"] is None else list(resolved["top"]),
+            "bottom_rgb": None if resolved["bottom"] is None else list(resolved["bottom"]),
+            **{f"{k}_mean_rgb": [float(v) for v in means[k]] if np.isfinite(means[k]).all() else None
+               for k in ("wall", "floor")},
+        }
+    if write_truth_masks:
+        info["truth_masks"] = "truth/masks"
     (out / "subject.json").write_text(json.dumps(info, indent=2))
     (out / "capture.json").write_text(json.dumps({"fps": motion.fps, "synthetic": True}, indent=2))
     return out
