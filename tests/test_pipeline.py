@@ -370,6 +370,21 @@ def test_auto_silhouettes_use_the_learned_segmenter_when_installed(capture, tmp_
     assert real() is False
 
 
+def test_a_subject_partly_out_of_the_volume_is_flagged_in_every_frame(capture, tmp_path):
+    """A volume that may not grow above 1.2 m (hull.max_extent): the subject's head and trunk are
+    cut off in every frame; the run flags each frame hull_cut, says so in the summary warning and
+    still writes the run (the feet and legs are there)."""
+    out = tmp_path / "run"
+    assert run_cli(["run", "--capture", capture, "--out", out, *FAST, "output.overlays=false",
+                    "hull.max_extent=[3.0,3.0,1.2]", "quality.min_matched_fraction=0"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    cut = sorted(f["frame"] for f in rep["frame_flags"] if f["check"] == "hull_cut")
+    assert cut == rep["frames"], rep["frame_flags"]
+    assert all("+z" in f["reason"] for f in rep["frame_flags"] if f["check"] == "hull_cut")
+    assert any("cuts the subject off in 6 frame(s)" in w for w in rep["warnings"]), rep["warnings"]
+    assert any(w.startswith("flagged frames: 6/6") for w in rep["warnings"])
+
+
 def test_hull_warnings_name_the_capture_frames(capture):
     """A fixed carving volume that cuts the subject's head off: every frame's hull touches the top
     face, and the hull sequence names frames 2..5 of the capture (``start=2``) as cut at +z, although
