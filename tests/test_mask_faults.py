@@ -2,21 +2,20 @@
 
 The strict visual hull loses the torso behind the hole in every camera; with
 ``hull.max_background_views: auto`` the pipeline carves 1-of-n, finds the one camera that vetoes a
-large share of the hull alone, keeps the torso in those frames and flags them ``mask_fault``
-naming the camera. On the intact masks it keeps exactly the strict hull.
+large share of the hull alone, keeps the torso in those frames and names the camera in
+``report.json``'s ``mask_faults``. On the intact masks it keeps exactly the strict hull.
 """
 from __future__ import annotations
 
 import shutil
 
 import cv2
-import numpy as np
 import pytest
 import torch
 
 from torchmocap.config import load_config
 from torchmocap.pipeline import Pipeline
-from torchmocap.quality import frame_flags
+from torchmocap.quality import mask_fault_records, summarize_mask_faults
 from torchmocap.synthetic.synth import read_ground_truth
 from torchmocap.utils import torch_threads
 
@@ -79,9 +78,10 @@ def test_one_camera_hole_is_overruled_and_named(captures):
     assert sorted(auto.faults) == list(range(T)) and {c for c, _ in auto.faults.values()} == {cam}
     share = auto.consistency  # (T, C)
     assert bool((share[:, 0] >= 0.06).all()) and bool((share[:, 0] >= 2 * share[:, 1:].amax(1)).all())
-    flags = frame_flags(list(range(T)), np.ones(T, bool), np.full((T, CAMERAS), np.nan), [f"c{k}" for k in range(CAMERAS)],
-                        {}, np.zeros((T, 14, 3)), np.arange(T) / 30, mask_faults=auto.faults)
-    assert [f["check"] for f in flags] == ["mask_fault"] * T and all(f["camera"] == cam for f in flags)
+    records = mask_fault_records(auto.faults)
+    assert [r["frame"] for r in records] == list(range(T)) and all(r["camera"] == cam for r in records)
+    assert all(abs(r["share"] - float(share[r["frame"], 0])) < 1e-4 for r in records)
+    assert summarize_mask_faults(records) == f"the hull overruled one camera's mask in {T} frame(s) ({cam}: {T})"
 
 
 def test_intact_masks_keep_exactly_the_strict_hull(captures):

@@ -94,8 +94,8 @@ class HullConfig:
     k-of-n carve that survives a hole in one camera's mask (a shirt the colour of the wall) at the
     price of phantom volume. ``auto`` (4 or more cameras, so that three views still agree; else 0):
     carve 1-of-n, and keep that hull only
-    in frames where one camera is at fault (``fault_fraction``, ``fault_ratio``; the frame is
-    flagged ``mask_fault`` naming it); every other frame gets exactly the strict hull."""
+    in frames where one camera is at fault (``fault_fraction``, ``fault_ratio``; report.json's
+    ``mask_faults`` names the frame and the camera); every other frame gets exactly the strict hull."""
     fault_fraction: float = 0.06
     """``auto``: a camera is at fault when it alone calls at least this share of the 1-of-n hull's
     voxels background (clean 8-camera frames of the demo: at most 0.035)..."""

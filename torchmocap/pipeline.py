@@ -893,10 +893,13 @@ class Pipeline:
         reproj = self.joint_reprojection(jc, hulls, capture)
         warnings = (list(capture.warnings) + (refinement["warnings"] if refinement else []) + hulls.warnings
                     + list(res.warnings))
-        from .quality import frame_flags, summarize_flags
+        from .quality import frame_flags, mask_fault_records, summarize_flags, summarize_mask_faults
 
         flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality,
-                            hull_cut=hulls.cut, mask_faults=hulls.faults)
+                            hull_cut=hulls.cut)
+        faults = mask_fault_records(hulls.faults)
+        if faults:
+            warnings.append(f"{summarize_mask_faults(faults)}; see mask_faults in report.json")
         if flags:
             warnings.append(f"flagged frames: {summarize_flags(flags, len(indices))}; see frame_flags in report.json")
         self._refuse_unmatched(flags, len(indices), iou, capture)
@@ -918,6 +921,7 @@ class Pipeline:
             "hull": {"volume_m3": hulls.volume.cpu().numpy().tolist(), "top_m": hulls.top.cpu().numpy().tolist(),
                      "surface_points": hulls.lengths.cpu().numpy().tolist()},
             "silhouette_iou": {c: iou[:, k].tolist() for k, c in enumerate(capture.cameras)},
+            "mask_faults": faults,
             "mask_consistency": None if hulls.consistency is None else
             {c: [round(float(x), 4) for x in hulls.consistency[:, k]] for k, c in enumerate(capture.cameras)},
             "silhouette_iou_mean": {c: float(np.nanmean(iou[:, k])) if np.isfinite(iou[:, k]).any() else None

@@ -7,16 +7,13 @@ measured and returns one record per problem::
     {"frame": 12, "camera": "cam03", "check": "iou", "reason": "silhouette IoU 0.41 in cam03 (its median 0.93)"}
 
 (``camera`` is None when no single camera is to blame; ``check`` is one of ``not_tracked``,
-``hull_cut``, ``mask_fault``, ``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
+``hull_cut``, ``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
 :class:`QualityConfig` (the run config's ``quality`` node):
 
 - **not tracked**: the tracker or the hull stage gave up on the frame (empty hull, too few
   points, a diverging fit);
 - **hull cut**: the carving volume still cuts the subject off at one of its faces after it grew
   (:mod:`torchmocap.volume`): the hull lacks a head, a hand or the feet;
-- **mask fault**: one camera's mask alone called much of the hull background (a hole, a shirt the
-  colour of the wall in that view), so the hull overruled it (``hull.max_background_views: auto``);
-  names the camera;
 - **silhouette IoU** of the posed model against one camera's mask, far below that camera's
   usual value (a camera covered, a late video, a second person) or below an absolute floor in
   every camera (the model does not match the masks at all);
@@ -30,14 +27,15 @@ the tracker's start.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["QualityConfig", "ANGLE_RANGES", "frame_flags", "summarize_flags", "matched_fraction"]
+__all__ = ["QualityConfig", "ANGLE_RANGES", "frame_flags", "summarize_flags", "matched_fraction",
+           "mask_fault_records", "summarize_mask_faults"]
 
 #: Generous ranges of motion (degrees) of the lower-limb angles (flexion, adduction, rotation) in
 #: the conventions of :mod:`torchmocap.kinematics` (Plug-in Gait signs): the normal ranges
@@ -96,7 +94,6 @@ def frame_flags(
     config: QualityConfig | None = None,
     not_tracked: dict[int, str] | None = None,
     hull_cut: dict[int, Sequence[str]] | None = None,
-    mask_faults: dict[int, tuple[str, float]] | None = None,
 ) -> list[dict[str, Any]]:
     """The flags of a tracked run (see the module), sorted by frame.
 
@@ -112,8 +109,6 @@ def frame_flags(
         not_tracked: frame index (position in ``frames``) -> why it was not tracked, optional.
         hull_cut: capture frame -> the faces of the carving volume that cut the subject off
             (:attr:`torchmocap.pipeline.HullSequence.cut`), optional.
-        mask_faults: capture frame -> (camera, share of the hull it alone called background), the
-            frames whose hull overruled one camera (:attr:`torchmocap.pipeline.HullSequence.faults`).
 
     Returns:
         ``[{"frame", "camera", "check", "reason"}, ...]``.
@@ -125,9 +120,6 @@ def frame_flags(
         _flag(out, frames[t], "not_tracked", "not tracked" + (f": {not_tracked[t]}" if not_tracked and t in not_tracked else ""))
     for f, faces in sorted((hull_cut or {}).items()):
         _flag(out, f, "hull_cut", f"the carving volume cuts the subject off at its {', '.join(faces)} face(s)")
-    for f, (cam, share) in sorted((mask_faults or {}).items()):
-        _flag(out, f, "mask_fault", f"{cam}'s mask alone calls {100 * share:.0f}% of the hull background (a hole, "
-                                    "a missed body part or a wrong mask); the hull kept those voxels", cam)
     _iou_flags(out, frames, valid, np.asarray(iou, dtype=float), cameras, q)
     _angle_flags(out, frames, valid, angles, q)
     _jump_flags(out, frames, valid, np.asarray(joint_centers, dtype=float), np.asarray(times, dtype=float), q)
@@ -176,6 +168,28 @@ def _jump_flags(out, frames, valid, jc, times, q: QualityConfig) -> None:
         if speed.max() > q.max_joint_speed:
             _flag(out, frames[b], "jump", f"joint centres jump: {speed.max():.1f} m/s since frame {frames[a]} "
                                   f"(more than {q.max_joint_speed} m/s)")
+
+
+def mask_fault_records(faults: dict[int, tuple[str, float]]) -> list[dict[str, Any]]:
+    """``report.json``'s ``mask_faults``: the frames whose hull overruled one camera's mask
+    (:attr:`torchmocap.pipeline.HullSequence.faults`), as ``{"frame", "camera", "share", "reason"}``.
+
+    They are not frame flags: the hull kept what the other cameras agree on, so the frame is
+    probably right; the camera's mask (a hole, a missed body part) is what to look at.
+    """
+    return [{"frame": int(f), "camera": cam, "share": round(float(share), 4),
+             "reason": f"{cam}'s mask alone calls {100 * share:.0f}% of the hull background (a hole, a missed body "
+                       "part or a wrong mask); the hull kept what the other cameras agree on"}
+            for f, (cam, share) in sorted(faults.items())]
+
+
+def summarize_mask_faults(records: list[dict[str, Any]]) -> str:
+    """One line: in how many frames the hull overruled a camera, and which cameras."""
+    per: dict[str, int] = {}
+    for r in records:
+        per[r["camera"]] = per.get(r["camera"], 0) + 1
+    return (f"the hull overruled one camera's mask in {len(records)} frame(s) ("
+            + ", ".join(f"{c}: {n}" for c, n in sorted(per.items(), key=lambda kv: (-kv[1], kv[0]))) + ")")
 
 
 def summarize_flags(flags: list[dict[str, Any]], num_frames: int) -> str:
