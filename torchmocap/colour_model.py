@@ -80,7 +80,7 @@ import torch
 from scipy.sparse.csgraph import breadth_first_order, maximum_flow
 from scipy.special import log_ndtr
 
-from torchmocap.errors import ConfigError, ShapeError
+from .errors import ConfigError, ShapeError
 
 __all__ = ["BACKGROUND_OUTLIER", "FOREGROUND_OUTLIER", "floor_mask", "graph_cut", "refine_with_colour_model"]
 
