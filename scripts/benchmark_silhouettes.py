@@ -334,17 +334,23 @@ def carved_batches(pipe, capture, indices: np.ndarray) -> Iterator[tuple[list[in
         yield idx, masks, pipe.carve(masks, capture.rig, grid, frame_ids=idx), {}
 
 
-def points_in_hull(points: torch.Tensor, carved) -> torch.Tensor:
-    """Whether points lie in a kept voxel of a carved grid.
+def points_in_hull(points: torch.Tensor, carved, tolerance_voxels: int = 0) -> torch.Tensor:
+    """Whether points lie in a kept voxel of a carved grid (or within ``tolerance_voxels`` voxels of one,
+    in the max norm: a joint within a voxel of a thin limb's skin can fall in a carved voxel).
 
     Args:
         points: (B, N, 3) world points, metres, one set per carved frame.
         carved: a carved :class:`~torchmocap.hull.VoxelGrid` with occupancy (B, X, Y, Z).
+        tolerance_voxels: dilate the occupancy by this many voxels first.
 
     Returns:
         (B, N) bool (False outside the grid).
     """
     occ = carved.occupancy
+    if tolerance_voxels > 0:
+        k = 2 * tolerance_voxels + 1
+        occ = torch.nn.functional.max_pool3d(occ.to(torch.float32).unsqueeze(1), k, stride=1,
+                                             padding=tolerance_voxels)[:, 0] > 0
     p = points.to(device=occ.device, dtype=torch.float64)
     lo = torch.tensor(carved.bounds_min, dtype=torch.float64, device=occ.device)
     ijk = torch.floor((p - lo) / carved.voxel_size).long()
@@ -448,12 +454,14 @@ def measure(spec: Spec, folder: Path, pipe, repo) -> dict[str, Any]:
     out_of_view = 1.0 - rig.in_view(uv, z).double().mean(-1)  # (T, C)
 
     ious, missed, extra, j_in, s_in, tops, vols, grid_out, cut_frames, boxes = [], [], [], [], [], [], [], [], {}, []
+    j_near = []
     pos = {int(f): k for k, f in enumerate(indices)}
     for idx, masks, carved, cut in carved_batches(pipe, capture, indices):
         k = [pos[int(i)] for i in idx]
         ms = mask_scores(masks.cpu().numpy().astype(bool), read_truth_masks(folder, capture.cameras, idx))
         ious.append(ms["iou"]); missed.append(ms["missed"]); extra.append(ms["extra"])
         j_in.append(points_in_hull(joints[idx], carved).cpu())
+        j_near.append(points_in_hull(joints[idx], carved, tolerance_voxels=1).cpu())
         s_in.append(points_in_hull(seg_centroids[k], carved).cpu())
         st = hull_stats(carved, dtype=torch.float64)
         tops.append(st.top.cpu()); vols.append(st.volume.cpu())
@@ -465,12 +473,14 @@ def measure(spec: Spec, folder: Path, pipe, repo) -> dict[str, Any]:
         boxes.append([list(map(float, carved.bounds_min)), list(map(float, carved.bounds_max))])
     iou, missed, extra = np.concatenate(ious), np.concatenate(missed), np.concatenate(extra)
     j_in, s_in = torch.cat(j_in).numpy(), torch.cat(s_in).numpy()
+    j_near = torch.cat(j_near).numpy()
     top, vol, grid_out = torch.cat(tops).numpy(), torch.cat(vols).numpy(), torch.cat(grid_out).numpy()
     mesh_top, posed_volume = mesh_top.numpy(), posed_volume.numpy()
     cams = list(capture.cameras)
     b, c = np.unravel_index(int(np.argmin(iou)), iou.shape)
     jf, sf = j_in.mean(1), s_in.mean(1)
     jfm = (j_in & j_mesh).sum(1) / np.maximum(j_mesh.sum(1), 1)
+    jfn = (j_near & j_mesh).sum(1) / np.maximum(j_mesh.sum(1), 1)
     sfm = (s_in & s_mesh).sum(1) / np.maximum(s_mesh.sum(1), 1)
     dtop = top - mesh_top
     dvol = (vol - posed_volume) / posed_volume
@@ -496,6 +506,8 @@ def measure(spec: Spec, folder: Path, pipe, repo) -> dict[str, Any]:
         "joints_in_mesh_mean": float(j_mesh.mean()),
         "joints_outside_mesh_frames": {j: int((~j_mesh[:, i]).sum()) for i, j in enumerate(names.JOINTS)
                                        if (~j_mesh[:, i]).any()},
+        "joints_within_voxel_of_in_mesh_mean": float(jfn.mean()),
+        "joints_within_voxel_of_in_mesh_min": float(jfn.min()),
         "joints_inside_of_in_mesh_mean": float(jfm.mean()),
         "joints_inside_of_in_mesh_min": float(jfm.min()),
         "joints_in_mesh_lost_frames": {j: int((j_mesh[:, i] & ~j_in[:, i]).sum()) for i, j in enumerate(names.JOINTS)
