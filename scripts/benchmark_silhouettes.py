@@ -642,20 +642,7 @@ def run_spec(spec: Spec, out: Path, repo, config=None, overrides: Sequence[str] 
 
 
 # --------------------------------------------------------------------------- reporting
-def _finite(x) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    return x
-
-
-def _write_json(path: Path, records: list[dict]) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(_finite(records), indent=1))
-    tmp.replace(path)
+from benchmark_accuracy import _write_json  # noqa: E402  (the same atomic, NaN-free JSON writer)
 
 
 def _source_state() -> str:

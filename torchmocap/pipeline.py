@@ -438,8 +438,6 @@ class Pipeline:
             ray_rig = rig.to(self.device, self.dtype)
         bar = self._bar(len(indices), "silhouettes + hull")
         for idx, masks, batch in self.carved_batches(capture, indices, state):
-            if not warnings:
-                warnings += self.volume_warnings
             t0 = time.perf_counter()
             carved, grid = batch.carved, batch.carved
             cut.update(batch.cut)
@@ -468,6 +466,7 @@ class Pipeline:
             small.append(m_small)
             bar.update(len(idx))
         bar.close()
+        warnings = list(self.volume_warnings) + warnings
         T = len(indices)
         N = max(max(lens), 1)
         P = torch.zeros(T, N, 3, dtype=self.dtype, device=self.device)
