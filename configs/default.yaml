@@ -84,9 +84,14 @@ track:
     knee_min_flexion_deg: -5.0
     elbow_min_flexion_deg: -5.0
   first_frame:
-    init: centroid
+    init: auto
     heading_hypotheses: 8
     min_travel: 0.1
+    window: 8
+    decisive_margin: 0.1
+    min_margin: 0.03
+    score_distance: 0.05
+    screen_points: 2000
     iterations: 40
     coarse_iterations: 20
     coarse_joint_weight: 10000.0

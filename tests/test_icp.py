@@ -600,8 +600,10 @@ def test_yaw_hypotheses_when_standing_still():
     R[0, 0] = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, yaw], dtype=F64))
     truth = forward_kinematics(R, torch.tensor([[1.0, -0.5, 0.0]], dtype=F64), body.joints)
     hull = transform_points(truth, body.points, body.labels).expand(2, -1, -1)
-    res = Tracker(model.points, model.labels, model.joints,options=track_options() ).track(hull)
-    assert any("hypotheses" in w for w in res.warnings)
+    res = Tracker(model.points, model.labels, model.joints, options=track_options()).track(hull)
+    # standing still: no trajectory heading, the 8 yaws are the candidates, one of them is kept
+    assert [c["source"] for c in res.start["candidates"]] == [f"yaw {45 * k}" for k in range(8)]
+    assert res.start["chosen"].startswith("yaw") and res.start["decided"] == "fit"
     # Heading of the pelvis's forward axis (+X in the rest pose).
     fwd = res.poses[:, 0, :2, 0]
     heading = torch.atan2(fwd[:, 1], fwd[:, 0])

@@ -36,6 +36,16 @@ def test_a_camera_whose_iou_drops_is_named():
     assert summarize_flags(fl, T) == f"2/{T} (iou cam03: 2)"
 
 
+def test_a_drop_in_most_cameras_blames_none_of_them():
+    r = _run()
+    r["iou"][5, :3] = 0.5  # 3 of 4 cameras in frame 105 (a second person crossing)
+    r["iou"][7, :2] = 0.5  # 2 of 4 in frame 107: still two cameras named
+    fl = frame_flags(**r)
+    assert [(f["frame"], f["camera"], f["check"]) for f in fl] == [
+        (105, None, "iou_many"), (107, "cam01", "iou"), (107, "cam02", "iou")]
+    assert "3 of 4 cameras (cam01, cam02, cam03; worst 0.50)" in fl[0]["reason"]
+
+
 def test_a_model_that_matches_no_mask_is_flagged_without_a_camera():
     r = _run()
     r["iou"][:] = 0.2  # every camera, every frame: nothing is "below its median", all below the floor

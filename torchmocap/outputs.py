@@ -2,7 +2,8 @@
 
 Layout (see ``docs/run_folder.md``)::
 
-    joint_centers.csv   long format frame,time,joint,x,y,z (metres); gaps left empty
+    joint_centers.csv   long format frame,time,joint,x,y,z,flags (metres); gaps left empty;
+                        flags: the frame's quality flags (check or check:camera, ;-separated)
     joint_centers.trc   OpenSim markers (Y up, metres)
     angles.csv          frame,time,joint,flexion,adduction,rotation (degrees)
     angles.mot          OpenSim motion file of the same angles
@@ -181,6 +182,18 @@ def write_overlays(out: Path, result, capture, model, pipeline, frames: list[int
     return written
 
 
+def frame_flag_column(report) -> list[str]:
+    """Per run frame, its ``frame_flags`` as ``check`` or ``check:camera`` (sorted, ``;``-separated;
+    empty when none): the ``flags`` column of ``joint_centers.csv``."""
+    pos = {int(f): t for t, f in enumerate(report.get("frames", []))}
+    per: list[set] = [set() for _ in pos]
+    for r in report.get("frame_flags", []):
+        t = pos.get(int(r["frame"]))
+        if t is not None:
+            per[t].add(r["check"] + (f":{r['camera']}" if r.get("camera") else ""))
+    return [";".join(sorted(x)) for x in per]
+
+
 def write_run_folder(out: Path, result, config, capture=None, model=None, truth=None, pipeline=None) -> None:
     """Write every file of the run folder (see the module docstring)."""
     from .io.csv import write_angles_csv, write_joint_centers_csv
@@ -190,7 +203,8 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
     rep = result.report
     times = result.times
     fps = rep.get("fps", 1.0 / max(np.diff(times).mean(), 1e-9) if len(times) > 1 else 30.0)
-    write_joint_centers_csv(out / "joint_centers.csv", result.joint_centers, times, names.JOINTS)
+    write_joint_centers_csv(out / "joint_centers.csv", result.joint_centers, times, names.JOINTS,
+                            flags=frame_flag_column(rep))
     write_trc(out / "joint_centers.trc", result.joint_centers, fps, names.JOINTS, times=times)
     ang_names = list(result.angles)
     if ang_names:

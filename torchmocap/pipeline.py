@@ -693,7 +693,7 @@ class Pipeline:
         for j, w in opts.terms.joint_weights.items():
             jw[names.JOINT_INDEX[j]] = float(w)
         joints = model.joints.to(self.device, self.dtype)
-        res = None
+        res = start = None
         passes = 1 + opts.refine.passes
         for p in range(passes):
             if res is not None:
@@ -712,12 +712,16 @@ class Pipeline:
             if res is not None and opts.refine.warm_start:
                 # every frame starts from the previous pass's pose: no alignment, no coarse stage
                 kw.update(start_poses=res.soft_poses, warm_start=True)
+            elif res is not None and start is not None:
+                # the first pass chose the start (its candidates and window): begin where it did
+                kw["first_pose"] = res.soft_poses[start["frame"]]
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
                               hinges=self.hinges(model), limits=self.limits(model), blend=blend)
             res = tracker.track(hulls.points, hulls.lengths, hulls.normals, centers=hulls.center, **kw)
+            start = res.start if start is None else start
         self.tracked_joints = joints
         self._tic("track", t0)
-        return res._replace(warnings=warns + list(res.warnings))
+        return res._replace(warnings=warns + list(res.warnings), start=start)
 
     def angles(self, model, poses: torch.Tensor) -> dict[str, np.ndarray]:
         """Lower-limb joint angles (degrees) of tracked poses (T, S, 4, 4)."""
@@ -894,8 +898,13 @@ class Pipeline:
                     + list(res.warnings))
         from .quality import frame_flags, mask_fault_records, summarize_flags, summarize_mask_faults
 
+        heading = {}
+        if res.start is not None and res.start["decided"] == "ambiguous":
+            why = (f"front and back not told apart at the start (the facing-away fit only "
+                   f"{100 * res.start['margin']:.1f} % worse)")
+            heading = {t: why for t in range(res.start["frame"], res.start["frame"] + res.start["window"])}
         flags = frame_flags(indices.tolist(), valid, iou, capture.cameras, angles, jc, times, self.config.quality,
-                            hull_cut=hulls.cut)
+                            hull_cut=hulls.cut, heading=heading)
         faults = mask_fault_records(hulls.faults)
         if faults:
             warnings.append(f"{summarize_mask_faults(faults)}; see mask_faults in report.json")
@@ -916,6 +925,7 @@ class Pipeline:
             "valid": valid.tolist(),
             "residual_rms_m": res.rms.cpu().numpy().tolist(),
             "icp_iterations": res.iterations.cpu().numpy().tolist(),
+            "start": None if res.start is None else {**res.start, "frame": int(indices[res.start["frame"]])},
             "joint_mismatch_m": {j: res.joint_mismatch[:, k].cpu().numpy().tolist() for k, j in enumerate(names.JOINTS)},
             "hull": {"volume_m3": hulls.volume.cpu().numpy().tolist(), "top_m": hulls.top.cpu().numpy().tolist(),
                      "surface_points": hulls.lengths.cpu().numpy().tolist()},

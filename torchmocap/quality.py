@@ -7,26 +7,33 @@ measured and returns one record per problem::
     {"frame": 12, "camera": "cam03", "check": "iou", "reason": "silhouette IoU 0.41 in cam03 (its median 0.93)"}
 
 (``camera`` is None when no single camera is to blame; ``check`` is one of ``not_tracked``,
-``hull_cut``, ``iou``, ``iou_all``, ``angle``, ``jump``). The checks, each with its threshold in
-:class:`QualityConfig` (the run config's ``quality`` node):
+``hull_cut``, ``heading``, ``iou``, ``iou_many``, ``iou_all``, ``angle``, ``jump``). The checks, each with its
+threshold in :class:`QualityConfig` (the run config's ``quality`` node) or the tracker's options:
 
 - **not tracked**: the tracker or the hull stage gave up on the frame (empty hull, too few
   points, a diverging fit);
 - **hull cut**: the carving volume still cuts the subject off at one of its faces after it grew
   (:mod:`torchmocap.volume`): the hull lacks a head, a hand or the feet;
+- **heading**: the tracker's start window could not tell the subject's front from its back
+  (:mod:`torchmocap.track.start`; ``track.first_frame.min_margin``): the window's frames may be
+  tracked facing the wrong way, left and right swapped;
 - **silhouette IoU** of the posed model against one camera's mask, far below that camera's
   usual value (a camera covered, a late video, a second person) or below an absolute floor in
-  every camera (the model does not match the masks at all);
+  every camera (the model does not match the masks at all); when it drops in most cameras at once
+  (at least half of them, and at least 3), one ``iou_many`` record without a camera: no camera
+  is to blame, something besides the subject is in the masks (a second person crossing);
 - **joint angles outside the anatomical range**: hip, knee and ankle angles beyond a generous
   range of motion (a foot turned over, a knee bent the wrong way, a swapped leg);
 - **jumps**: a joint centre moving faster between two tracked frames than a body part does.
 
 The thresholds are generous: the benchmark's clean cells and the demo raise no flag
-(``tests/test_quality.py``); what they miss (a whole-body flip that keeps the outline) is left to
-the tracker's start.
+(``tests/test_quality.py``). A whole-body flip keeps the outline, so no IoU check sees it: the
+tracker's start window (:mod:`torchmocap.track.start`) decides front from back with a fit score
+and flags the frames it could not decide.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -94,6 +101,7 @@ def frame_flags(
     config: QualityConfig | None = None,
     not_tracked: dict[int, str] | None = None,
     hull_cut: dict[int, Sequence[str]] | None = None,
+    heading: dict[int, str] | None = None,
 ) -> list[dict[str, Any]]:
     """The flags of a tracked run (see the module), sorted by frame.
 
@@ -109,6 +117,8 @@ def frame_flags(
         not_tracked: frame index (position in ``frames``) -> why it was not tracked, optional.
         hull_cut: capture frame -> the faces of the carving volume that cut the subject off
             (:attr:`torchmocap.pipeline.HullSequence.cut`), optional.
+        heading: frame index (position in ``frames``) -> why the subject may be tracked facing
+            the wrong way (the start window could not tell front from back), optional.
 
     Returns:
         ``[{"frame", "camera", "check", "reason"}, ...]``.
@@ -120,6 +130,8 @@ def frame_flags(
         _flag(out, frames[t], "not_tracked", "not tracked" + (f": {not_tracked[t]}" if not_tracked and t in not_tracked else ""))
     for f, faces in sorted((hull_cut or {}).items()):
         _flag(out, f, "hull_cut", f"the carving volume cuts the subject off at its {', '.join(faces)} face(s)")
+    for t, why in sorted((heading or {}).items()):
+        _flag(out, frames[t], "heading", why)
     _iou_flags(out, frames, valid, np.asarray(iou, dtype=float), cameras, q)
     _angle_flags(out, frames, valid, angles, q)
     _jump_flags(out, frames, valid, np.asarray(joint_centers, dtype=float), np.asarray(times, dtype=float), q)
@@ -139,9 +151,18 @@ def _iou_flags(out, frames, valid, iou, cameras, q: QualityConfig) -> None:
             _flag(out, frames[t], "iou_all", f"silhouette IoU below {q.min_iou} in every camera (best {np.nanmax(row):.2f}): "
                                   "the model does not match the masks")
             continue
-        for c, name in enumerate(cameras):
-            if np.isfinite(row[c]) and np.isfinite(med[c]) and row[c] < med[c] - q.iou_drop:
-                _flag(out, frames[t], "iou", f"silhouette IoU {row[c]:.2f} in {name} (its median {med[c]:.2f})", name)
+        drop = [c for c in range(len(cameras))
+                if np.isfinite(row[c]) and np.isfinite(med[c]) and row[c] < med[c] - q.iou_drop]
+        if len(drop) >= max(3, math.ceil(len(cameras) / 2)):
+            # no single camera to blame: something besides the subject is in most masks
+            _flag(out, frames[t], "iou_many",
+                  f"silhouette IoU far below its median in {len(drop)} of {len(cameras)} cameras "
+                  f"({', '.join(cameras[c] for c in drop)}; worst {np.nanmin(row[drop]):.2f}): something besides the "
+                  "subject is in the masks (a second person, a moved object, a change of light)")
+            continue
+        for c in drop:
+            name = cameras[c]
+            _flag(out, frames[t], "iou", f"silhouette IoU {row[c]:.2f} in {name} (its median {med[c]:.2f})", name)
 
 
 def _angle_flags(out, frames, valid, angles, q: QualityConfig) -> None:

@@ -34,7 +34,7 @@ __all__ = [
 ]
 
 #: First-frame starts.
-INITS = ("centroid", "hypotheses", "landmarks")
+INITS = ("auto", "centroid", "hypotheses", "landmarks")
 
 
 def _at_least(key: str, value: float, low: float, strict: bool = False) -> None:
@@ -172,15 +172,30 @@ class TermOptions:
 class FirstFrameOptions:
     """``track.first_frame``: the start of the first tracked frame."""
 
-    init: str = "centroid"
-    """centroid (heading from the centre-of-volume trajectory, hypotheses when the subject does not
-    travel), hypotheses (always try ``heading_hypotheses`` yaws) or landmarks (the MediaPipe
-    segmenter's 2D body landmarks, triangulated: a start pose and an anchor term in every frame;
-    needs ``silhouettes.method: mediapipe``)."""
+    init: str = "auto"
+    """auto (``heading_hypotheses`` yaws and the heading of the centre-of-volume trajectory, when
+    the subject travels, all scored by :func:`~torchmocap.track.start.fit_score`), centroid (the
+    trajectory's heading alone when the subject travels, else the yaws: faster, but a subject who
+    turns or steps in place can lock into a mirror), hypotheses (the yaws alone) or landmarks (the
+    MediaPipe segmenter's 2D body landmarks, triangulated: a start pose, beside the yaws, and an
+    anchor term in every frame; needs ``silhouettes.method: mediapipe``)."""
     heading_hypotheses: int = 8
     """Yaw hypotheses solved as one batch."""
     min_travel: float = 0.1
-    """Centre travel (m) needed to take the heading from the trajectory."""
+    """Centre travel (m) needed to take a heading from the trajectory."""
+    window: int = 8
+    """Frames over which the best start and the best one facing the other way are both tracked
+    until their mean fit scores separate (1: decide on the first frame)."""
+    decisive_margin: float = 0.1
+    """Relative gap of the mean fit scores that ends the start window early."""
+    min_margin: float = 0.03
+    """A gap still below this at the end of the window flags its frames (``heading``), unless the
+    trajectory settles it (the subject walks towards one of the two)."""
+    score_distance: float = 0.05
+    """Truncation distance (m) of the fit score."""
+    screen_points: int = 2000
+    """Hull points (evenly strided, each pair weighted by the stride; 0: all) of the coarse stage
+    that screens the candidates before the two kept ones get the full solve."""
     iterations: int = 40
     """ICP iterations of the first frame's regular solve."""
     coarse_iterations: int = 20
@@ -196,6 +211,11 @@ class FirstFrameOptions:
         _one_of("track.first_frame.init", self.init, INITS)
         _at_least("track.first_frame.heading_hypotheses", self.heading_hypotheses, 1)
         _at_least("track.first_frame.min_travel", self.min_travel, 0)
+        _at_least("track.first_frame.window", self.window, 1)
+        _at_least("track.first_frame.decisive_margin", self.decisive_margin, 0)
+        _at_least("track.first_frame.min_margin", self.min_margin, 0)
+        _at_least("track.first_frame.score_distance", self.score_distance, 0, strict=True)
+        _at_least("track.first_frame.screen_points", self.screen_points, 0)
         _at_least("track.first_frame.iterations", self.iterations, 0)
         _at_least("track.first_frame.coarse_iterations", self.coarse_iterations, 0)
         _at_least("track.first_frame.coarse_joint_weight", self.coarse_joint_weight, 0)

@@ -24,6 +24,7 @@ from .correspond import valid_mask
 from .geometry import joint_predictions
 from .options import TrackOptions
 from .solver import PoseSolution, build_nn, check_model, solve_pose
+from .start import angle_between, fit_score, headings, pick_candidates
 
 __all__ = ["Tracker", "TrackResult", "centroid_alignment", "yaw_hypotheses", "heading_from_trajectory"]
 
@@ -94,6 +95,12 @@ class TrackResult(NamedTuple):
         valid: (T,) bool, the frame was fitted.
         iterations: (T,) long ICP iterations.
         warnings: one line per flagged frame.
+        start: how the first frame was started (None with ``warm_start``): ``frame``,
+            ``candidates`` (source, heading and :func:`~torchmocap.track.start.fit_score` of each
+            start after the first frame's solve), ``kept`` (the ones followed), ``chosen``,
+            ``heading_deg``, ``window`` (frames followed), ``margin`` (relative gap of the mean
+            scores; None with one candidate kept), ``mean_score_mm2`` and ``decided`` (fit,
+            trajectory or ambiguous).
     """
 
     poses: torch.Tensor
@@ -104,6 +111,7 @@ class TrackResult(NamedTuple):
     valid: torch.Tensor
     iterations: torch.Tensor
     warnings: list[str]
+    start: dict | None = None
 
 
 def _thin_hull(hull, lengths, normals, keep: int):
@@ -206,24 +214,123 @@ class Tracker:
                            max_distance=distance, max_normal_angle_deg=None, **changes).poses
 
     def _first_start(self, f, centers, usable, start_poses, warnings):
-        """(K, S, 4, 4) the first frame's starts: the given start pose, the heading from the
-        centre trajectory, or ``heading_hypotheses`` yaws."""
+        """(K, S, 4, 4) the first frame's candidate starts and their sources (K names): the given
+        start pose (never trusted alone), the heading of the centre trajectory and
+        ``heading_hypotheses`` yaws, as ``first_frame.init`` says
+        (:class:`~torchmocap.track.options.FirstFrameOptions`)."""
         ff = self.options.first_frame
-        if start_poses is not None:
-            return start_poses[f][None]
         dt, dev = self.points.dtype, centers.device
         fwd = torch.as_tensor(self.model_forward, dtype=dt)
         model_heading = math.atan2(float(fwd[1]), float(fwd[0]))
-        heading = None
-        if ff.init != "hypotheses":
+        yaws, sources = [], []
+        if ff.init in ("auto", "centroid"):
             heading = heading_from_trajectory(centers, usable, ff.min_travel)
-            if heading is None:
+            if heading is not None:
+                yaws.append(heading - model_heading)
+                sources.append("trajectory")
+            elif ff.init == "centroid":
                 warnings.append(f"frame {f}: centre moved < {ff.min_travel} m, heading from {ff.heading_hypotheses} hypotheses")
-        if heading is not None:
-            yaws = torch.tensor([heading - model_heading], dtype=dt, device=dev)
+        if ff.init != "centroid" or not yaws:
+            hyp = yaw_hypotheses(ff.heading_hypotheses, centers)
+            yaws += hyp.tolist()
+            sources += [f"yaw {math.degrees(float(y)):.0f}" for y in hyp]
+        init = centroid_alignment(self.points.mean(0).to(dev), centers[f].expand(len(yaws), 3),
+                                  torch.tensor(yaws, dtype=dt, device=dev))
+        if start_poses is not None:
+            init = torch.cat([start_poses[f][None], init])
+            sources = ["start pose"] + sources
+        return init, sources
+
+    def _score(self, poses, hull, lengths, f) -> torch.Tensor:
+        """(K,) :func:`~torchmocap.track.start.fit_score` of poses (K, S, 4, 4) in frame ``f``."""
+        n = hull.shape[1] if lengths is None else int(lengths[f])
+        return fit_score(self.points, self.labels, poses, hull[f, :n], self.options.first_frame.score_distance)
+
+    def _start_window(self, f0, hull, lengths, hull_normals, centers, usable, start_poses, anchors, anchor_weights,
+                      rays, restart, warnings):
+        """The first tracked frames: the candidate starts of frame ``f0`` solved as one batch, the best
+        one and the best one facing the other way followed over ``first_frame.window`` frames, the
+        lower mean :func:`~torchmocap.track.start.fit_score` kept.
+
+        Returns the kept candidate's solutions of frames ``f0, f0 + 1, ...`` (a list of one-sample
+        :class:`PoseSolution`) and the start record (:attr:`TrackResult.start`)."""
+        ff = self.options.first_frame
+        T = hull.shape[0]
+
+        def frame_inputs(f):
+            L = None if lengths is None else lengths[f:f + 1]
+            Hn = None if hull_normals is None else hull_normals[f:f + 1]
+            A = None if anchors is None else (anchors[f:f + 1].to(hull.device), anchor_weights[f:f + 1].to(hull.device))
+            return hull[f:f + 1], L, Hn, A, None if rays is None else rays.frame(f)
+
+        init, sources = self._first_start(f0, centers, usable, start_poses, warnings)
+        H1, L, Hn, A, rf = frame_inputs(f0)
+        if init.shape[0] > 2 and ff.coarse_iterations > 0:
+            # screen the candidates with the coarse stage alone, on a thinned hull; the two kept
+            # ones then get the first frame's full solve
+            Hc, Lc, Hnc, stride = _thin_hull(H1, L, Hn, ff.screen_points)
+            gate = max(self.options.solve.max_distance if math.isfinite(self.options.solve.max_distance) else 0.0, 0.3)
+            screened = self._coarse(Hc, Lc, Hnc, init, ff.coarse_iterations, gate, anchors=A, hull_pair_weight=stride)
+            score = self._score(screened, hull, lengths, f0)
+            head = headings(screened, self.model_forward)
+            keep = pick_candidates(score, head)
+            sol = self._solve(H1, L, Hn, screened[keep], ff.iterations, self.options.solve.symmetric or ff.symmetric,
+                              anchors=A, rays=rf)
+            idx = list(range(len(keep)))
         else:
-            yaws = yaw_hypotheses(ff.heading_hypotheses, centers)
-        return centroid_alignment(self.points.mean(0).to(dev), centers[f].expand(yaws.shape[0], 3), yaws)
+            sol = self._first_frame(H1, L, Hn, init, A, rf)
+            score = self._score(sol.poses, hull, lengths, f0)
+            head = headings(sol.poses, self.model_forward)
+            keep = idx = pick_candidates(torch.where(sol.diverged, torch.full_like(score, math.inf), score), head)
+        record = {
+            "frame": int(f0),
+            "candidates": [{"source": s, "heading_deg": round(math.degrees(float(h)), 1),
+                            "score_mm2": round(1e6 * float(c), 2) if math.isfinite(float(c)) else None}
+                           for s, h, c in zip(sources, head, score)],
+        }
+        runs = [[PoseSolution(*(x[i:i + 1] for x in sol))] for i in idx]
+        s0 = self._score(sol.poses[idx], hull, lengths, f0)
+        totals = [math.inf if bool(sol.diverged[i]) else float(s0[n]) for n, i in enumerate(idx)]
+
+        def margin():
+            m = [t / len(r) for t, r in zip(totals, runs)]
+            lo, hi = min(m), max(m)
+            return (hi - lo) / max(lo, 1e-6) if math.isfinite(hi) else math.inf  # scores below 1 mm^2 are alike
+
+        f = f0 + 1
+        while len(runs) > 1 and margin() < ff.decisive_margin and f < min(T, f0 + ff.window) and bool(usable[f]):
+            H1, L, Hn, A, rf = frame_inputs(f)
+            for i, run in enumerate(runs):
+                prev = run[-1].poses[0]
+                prev2 = run[-2].poses[0] if len(run) > 1 else None
+                s = _best_of(self._next_frame(H1, L, Hn, prev, prev2, start_poses[f] if restart else None, A, rf))
+                run.append(s)
+                bad = bool(s.diverged[0]) or not bool(torch.isfinite(s.poses).all())
+                totals[i] += math.inf if bad else float(self._score(s.poses, hull, lengths, f)[0])
+            f += 1
+        means = [t / len(r) for t, r in zip(totals, runs)]
+        best = min(range(len(runs)), key=lambda i: means[i])
+        m = margin() if len(runs) > 1 else math.inf
+        decided = "fit"
+        if len(runs) > 1 and m < ff.min_margin:
+            decided = "ambiguous"
+            heading = heading_from_trajectory(centers, usable, ff.min_travel)
+            if heading is not None and ff.init != "landmarks":
+                h = [float(headings(r[0].poses, self.model_forward)[0]) for r in runs]
+                near = [angle_between(x, heading) < math.pi / 2 for x in h]
+                if sum(near) == 1:
+                    best, decided = near.index(True), "trajectory"
+        record.update(
+            kept=[sources[k] for k in keep], chosen=sources[keep[best]],
+            heading_deg=round(math.degrees(float(headings(runs[best][0].poses, self.model_forward)[0])), 1),
+            window=len(runs[best]), margin=None if not math.isfinite(m) else round(m, 4),
+            mean_score_mm2=[round(1e6 * x, 2) if math.isfinite(x) else None for x in means], decided=decided,
+        )
+        if decided == "ambiguous":
+            warnings.append(
+                f"frames {f0}-{f0 + len(runs[best]) - 1}: the start's heading is ambiguous (the facing-away fit "
+                f"scores only {100 * m:.1f} % worse); check the overlays")
+        return runs[best], record
 
     def _first_frame(self, H1, L, Hn, init, A, rf) -> PoseSolution:
         """The first frame's solve from its starts ``init`` (K, S, 4, 4)."""
@@ -268,6 +375,7 @@ class Tracker:
         anchor_weights: torch.Tensor | None = None,
         rays=None,
         warm_start: bool = False,
+        first_pose: torch.Tensor | None = None,
     ) -> TrackResult:
         """Fit every frame of a sequence.
 
@@ -292,6 +400,9 @@ class Tracker:
                 only the regular solve (no first-frame alignment, no coarse stage, no prediction
                 from the previous frames). For a second pass over a sequence that an earlier
                 pass has already tracked, where those poses are closer than any prediction.
+            first_pose: (S, 4, 4) the start of the first tracked frame, used alone: no
+                candidates and no start window (e.g. the pose an earlier pass over the same
+                sequence chose); the result's ``start`` is then None.
 
         Returns:
             :class:`TrackResult`.
@@ -314,6 +425,8 @@ class Tracker:
         warnings: list[str] = []
         restart = o.landmarks.restart and start_poses is not None
         prev = prev2 = None
+        pending: list = []  # the start window's solutions, by frame
+        start = None
         for f in range(T):
             L = None if lengths is None else lengths[f:f + 1]
             Hn = None if hull_normals is None else hull_normals[f:f + 1]
@@ -329,9 +442,15 @@ class Tracker:
             rf = None if rays is None else rays.frame(f)
             if warm_start and start_poses is not None:
                 sol = self._solve(H1, L, Hn, start_poses[f][None], o.solve.iterations, anchors=A, rays=rf)
+            elif f < len(pending):
+                sol = pending[f]
+            elif prev is None and first_pose is not None:
+                sol = self._first_frame(H1, L, Hn, first_pose.to(dev, dt)[None], A, rf)
             elif prev is None:
-                init = self._first_start(f, centers, usable, start_poses, warnings)
-                sol = self._first_frame(H1, L, Hn, init, A, rf)
+                sols, start = self._start_window(f, hull, lengths, hull_normals, centers, usable, start_poses,
+                                                 anchors, anchor_weights, rays, restart, warnings)
+                pending = [None] * f + sols
+                sol = pending[f]
             else:
                 sol = self._next_frame(H1, L, Hn, prev, prev2, start_poses[f] if restart else None, A, rf)
             sol = _best_of(sol)
@@ -348,7 +467,7 @@ class Tracker:
         chain, centres = consistent_chain(soft, self.points, self.labels, self.joints)
         a_p, a_c = joint_predictions(soft, self.joints)
         return TrackResult(poses=chain, soft_poses=soft, joint_centers=centres, joint_mismatch=(a_p - a_c).norm(dim=-1),
-                           rms=rms, valid=valid, iterations=iters, warnings=warnings)
+                           rms=rms, valid=valid, iterations=iters, warnings=warnings, start=start)
 
     def _check_inputs(self, hull, mask, counts, centers, start_poses, anchors, anchor_weights):
         """Checked centres (T, 3), start poses and the usable frames (T,) of :meth:`track`."""
