@@ -66,16 +66,24 @@ TUNING_MOTIONS = ("gait", "throw", "jacks")
 #: HELD-OUT subjects: never run while choosing parameters.
 HELDOUT_SUBJECTS = {77: "female, 1.55 m, 0.044 m^3",
                     28: "male, 1.75 m, 0.067 m^3"}
-#: HELD-OUT motions.
-HELDOUT_MOTIONS = ("squat", "turn")
+#: HELD-OUT motions. "pivot" (a turn in place on one foot, a knee lifted, an arm raised) was added
+#: in the tenth landing, with the ``clothed`` cells: a capture like it was once tracked facing
+#: backwards in every frame. It was never run while choosing the start's parameters.
+HELDOUT_MOTIONS = ("squat", "turn", "pivot")
 SPLITS = {"tuning": (TUNING_SUBJECTS, TUNING_MOTIONS), "heldout": (HELDOUT_SUBJECTS, HELDOUT_MOTIONS)}
 
 CAMERAS = (4, 8)
-NOISES = ("clean", "noisy")
+NOISES = ("clean", "noisy", "clothed")
 #: Noise levels: clean = no imperfection at all; noisy = the ``mild`` preset of
 #: :meth:`torchmocap.synthetic.synth.NoiseOptions.parse` (sensor noise, calibration errors, 5 mm clothing,
 #: floor shadow; segmentation blobs only affect written masks, which are not written here).
-NOISE_PRESETS = {"clean": "none", "noisy": "mild"}
+NOISE_PRESETS = {"clean": "none", "noisy": "mild",
+                 "clothed": "sensor_sigma=2,calib_rotation_deg=0.1,calib_translation_m=0.002,calib_focal_frac=0.002,"
+                            "seg_blobs=2,clothing_m=0.025,shadow=0.3"}
+#: The ``clothed`` level (``mild`` with 25 mm of loose clothing instead of 5 mm) is run for these
+#: motions only: the turns in place, where a body's outline from behind is closest to its outline
+#: from the front.
+CLOTHED_MOTIONS = ("turn", "pivot")
 #: Hard-joint rows are added for these (cameras, noise) cells.
 HARD_JOINT_CELLS = ((8, "clean"),)
 
@@ -83,7 +91,7 @@ HARD_JOINT_CELLS = ((8, "clean"),)
 JOINT_OFFSET_STD = 0.015
 #: Seconds of each motion covered by the frames (fps = frames / span unless --fps is given):
 #: one gait stride, one squat repetition, the whole throw, the whole turn, two jacks.
-MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "jacks": 2.4, "lunge": 4.0, "rom": 6.0, "stand": 1.0}
+MOTION_SPAN_S = {"gait": 1.1, "squat": 3.0, "throw": 1.6, "turn": 3.0, "pivot": 2.0, "jacks": 2.4, "lunge": 4.0, "rom": 6.0, "stand": 1.0}
 
 DEFAULT_FRAMES = 30
 DEFAULT_SIZE = (480, 360)  # the demo's size; --size 640x480 for finer silhouettes
@@ -150,6 +158,8 @@ def grid_cells(split: str = "tuning", frames: int = DEFAULT_FRAMES, size: tuple[
             for m in motions:
                 for c in cameras:
                     for n in noises:
+                        if n == "clothed" and m not in CLOTHED_MOTIONS:
+                            continue
                         kw = dict(split=p, subject=s, motion=m, cameras=c, noise=n, frames=frames,
                                   size=tuple(size), fps=fps)
                         cells.append(Cell(**kw))
@@ -275,6 +285,12 @@ def run_cell(cell: Cell, out: Path, repo: Repository, config: Optional[str | Pat
             knee_adduction_error_deg=ev.get("knee_adduction_error_deg"),
             **{k: ev.get(k) for k in OFFSET_KEYS},
             frames_evaluated=ev["frames_evaluated"],
+            heading_error_deg=(ev.get("heading") or {}).get("heading_error_deg"),
+            flipped_frames=(ev.get("heading") or {}).get("flipped_frames"),
+            swapped_frames=(ev.get("heading") or {}).get("swapped_frames"),
+            start=res.report.get("start"),
+            flagged_frames=len({f["frame"] for f in res.report.get("frame_flags", [])}),
+            flag_checks=sorted({f["check"] for f in res.report.get("frame_flags", [])}),
             frames_tracked=int(np.asarray(res.valid).sum()),
             warnings=len(res.report.get("warnings", [])),
             runtime_s={"synthesis": t_synth, "pipeline": t_pipe,
@@ -392,6 +408,9 @@ def aggregate(records: Sequence[dict]) -> list[dict[str, Any]]:
             row["mean_joint_error_mm"] = float((n * je).sum() / n.sum())
             row["frames_tracked"] = int(sum(r["frames_tracked"] for r in ok))
             row["frames"] = int(sum(r["frames"] for r in rs))
+            row["flipped_frames"] = int(sum(r.get("flipped_frames") or 0 for r in ok))
+            row["swapped_frames"] = int(sum(r.get("swapped_frames") or 0 for r in ok))
+            row["flagged_frames"] = int(sum(r.get("flagged_frames") or 0 for r in ok))
             for key in ("knee_flexion_offset_deg", "knee_adduction_offset_deg"):
                 v = [r[key] for r in ok if r.get(key) is not None]
                 if v:
@@ -443,24 +462,29 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
          f"({', '.join(f'{k} {v} s' for k, v in MOTION_SPAN_S.items() if k in grid_motions)}) unless set",
          f"- cameras: ring of radius {RIG['radius']} m at {RIG['height']} m, looking at {RIG['target_height']} m",
          "- noise: clean = none; noisy = preset `mild` (sensor σ 2 grey levels, calibration 0.1° / 2 mm / 0.2 % "
-         "focal, 5 mm clothing, floor shadow 0.3)",
+         "focal, 5 mm clothing, floor shadow 0.3); clothed = `mild` with 25 mm of loose clothing, for the turns "
+         f"in place only ({', '.join(CLOTHED_MOTIONS)})",
          f"- pipeline config: `{Path(config).name if config else 'defaults'}` + "
          f"`{' '.join([*BASE_OVERRIDES, *overrides])}`; hard-joint rows add `track.terms.hard_joints=true`",
          "- seeds: the scene and noise seed is crc32(subject/motion); the chain seed is the subject index", "",
          "## Aggregates (pooled over cells)", "",
          "| split | cameras | noise | joints | cells | joint error (mm) | knee flexion (°) | "
-         "knee ab/adduction (°) | frames tracked |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "knee ab/adduction (°) | frames tracked | flipped / swapped | flagged |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in aggregate(records):
         fail = f" ({a['failed']} failed)" if a["failed"] else ""
         L.append(f"| {a['split']} | {a['cameras']} | {a['noise']} | {a['joints']} | {a['cells']}{fail} | "
                  f"{num(a.get('mean_joint_error_mm'))} | {_pm(a.get('knee_flexion_error_deg'))} | "
                  f"{_pm(a.get('knee_adduction_error_deg'))} | "
-                 f"{a.get('frames_tracked', 0)}/{a.get('frames', 0)} |")
+                 f"{a.get('frames_tracked', 0)}/{a.get('frames', 0)} | "
+                 f"{a.get('flipped_frames', 0)} / {a.get('swapped_frames', 0)} | {a.get('flagged_frames', 0)} |")
     L.append(f"| seed paper (real subjects vs markers) | 8 (4 suffice) | real | soft | – | "
              f"≈{PAPER['joint_error_mm']:.0f} | "
              f"{PAPER['knee_flexion_deg'][0]} ± {PAPER['knee_flexion_deg'][1]} | "
-             f"{PAPER['knee_adduction_deg'][0]} ± {PAPER['knee_adduction_deg'][1]} | – |")
+             f"{PAPER['knee_adduction_deg'][0]} ± {PAPER['knee_adduction_deg'][1]} | – | – | – |")
+    L += ["", "*flipped*: frames whose tracked pelvis heading is more than 90° from the truth's (tracked facing "
+          "away); *swapped*: frames where most left/right joint pairs lie nearer the truth's other side; "
+          "*flagged*: frames with a `frame_flags` record in the run's report.json."]
     L += ["", "### Knee angles: each knee's constant offset, and the error without it", "",
           "A constant offset per knee is what a different anatomical axis gives: the subject's thigh and "
           "shank axes run through its own (displaced) hip, knee and ankle centres, the tracked model's "
@@ -473,18 +497,20 @@ def markdown(records: Sequence[dict], config=None, overrides: Sequence[str] = ()
                  f"{num(a.get('knee_adduction_offset_deg'))} | {_pm(a.get('knee_adduction_error_offset_removed_deg'))} |")
     L += ["", "## Cells", "",
           "| split | subject | motion | cameras | noise | joints | joint error (mm) | knee flexion (°) | "
-          "knee ab/adduction (°) | tracked | model used | time (s) |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "knee ab/adduction (°) | tracked | heading error max (°) | start margin | model used | time (s) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         subj = f"{r['subject']} ({r.get('subject_sex', '?')[:1]}, {num(r.get('subject_stature_m'), '{:.2f}')} m)"
         if r["status"] != "ok":
             L.append(f"| {r['split']} | {subj} | {r['motion']} | {r['cameras']} | {r['noise']} | {r['joints']} | "
-                     f"failed: {r.get('error', '?')[:80].replace('|', '/')} | | | | | "
+                     f"failed: {r.get('error', '?')[:80].replace('|', '/')} | | | | | | | "
                      f"{num(r['runtime_s'].get('cell'), '{:.0f}')} |")
             continue
         L.append(f"| {r['split']} | {subj} | {r['motion']} | {r['cameras']} | {r['noise']} | {r['joints']} | "
                  f"{num(r['mean_joint_error_mm'])} | {_pm(r.get('knee_flexion_error_deg'))} | "
                  f"{_pm(r.get('knee_adduction_error_deg'))} | {r['frames_tracked']}/{r['frames']} | "
+                 f"{num((r.get('heading_error_deg') or {}).get('max'), '{:.0f}')} | "
+                 f"{num((r.get('start') or {}).get('margin'), '{:.2f}')} | "
                  f"{r['selected_model']} ({num(r.get('selected_stature_m'), '{:.2f}')} m) | "
                  f"{num(r['runtime_s'].get('cell'), '{:.0f}')} |")
     ok = [r for r in records if r["status"] == "ok"]

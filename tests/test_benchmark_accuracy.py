@@ -1,6 +1,7 @@
 """scripts/benchmark_accuracy.py: the fixed split, the repository subset, the pooling, one tiny cell."""
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -57,6 +58,19 @@ class TestSplit:
         assert len(hard) == n and all((c.cameras, c.noise) == (8, "clean") for c in hard)
         # a hard row shares its soft twin's capture
         assert {c.capture_name for c in hard} <= {c.capture_name for c in soft}
+
+    def test_clothed_cells_are_the_turns_in_place(self, bench):
+        held = bench.grid_cells("heldout")
+        clothed = [c for c in held if c.noise == "clothed"]
+        assert {c.motion for c in clothed} == set(bench.CLOTHED_MOTIONS) <= set(bench.HELDOUT_MOTIONS)
+        assert len(clothed) == len(bench.HELDOUT_SUBJECTS) * len(bench.CLOTHED_MOTIONS) * len(bench.CAMERAS)
+        assert not [c for c in bench.grid_cells("tuning") if c.noise == "clothed"]
+        # the clothed preset differs from mild by its clothing alone
+        from torchmocap.synthetic.synth import NoiseOptions
+
+        mild, clothed_noise = NoiseOptions.parse("mild"), NoiseOptions.parse(bench.NOISE_PRESETS["clothed"])
+        assert clothed_noise.clothing_m == 0.025 and mild.clothing_m == 0.005
+        assert dataclasses.replace(clothed_noise, clothing_m=mild.clothing_m) == mild
 
     def test_bad_split_raises(self, bench):
         with pytest.raises(ValueError, match="split"):
@@ -140,6 +154,10 @@ def test_one_tiny_cell_end_to_end(bench, repo, tmp_path):
     # 3.8 +- 3.4 deg; bounded about 12 mm / 4 deg above that (a lost or mirrored track gives 150+ mm)
     assert 5 < rec["mean_joint_error_mm"] < 35
     assert rec["knee_flexion_error_deg"]["mean"] < 8
+    # tracked facing the right way, left on the left, in every frame (against the truth's hips)
+    assert rec["flipped_frames"] == 0 and rec["swapped_frames"] == 0
+    assert rec["heading_error_deg"]["max"] < 20
+    assert rec["start"]["decided"] == "fit" and rec["start"]["chosen"]
     # the run used background subtraction of colour frames: the capture has plates, no masks
     cap = Path(rec["capture"])
     assert (cap / "background").is_dir() and not (cap / "silhouettes").exists()

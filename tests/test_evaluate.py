@@ -369,3 +369,37 @@ def test_cli_evaluate_refuses_the_truth_of_another_capture(tmp_path):
     write_joint_centers_csv(other, tr["joints"], np.arange(40) / 25.0, names.JOINTS)
     with pytest.raises(TorchmocapError, match=r"other/ground_truth\.csv.*25 fps.*run.*30 fps"):
         cli_evaluate(str(run), str(other))
+
+
+# ------------------------------------------------------------------------ heading check
+def _standing(T=4, yaw_deg=0.0):
+    """(T, J, 3) joints of a body facing ``yaw_deg`` (its left is +Y when facing +X), walking."""
+    from torchmocap.synthetic.procedural import _REST_JOINTS
+
+    base = np.array([_REST_JOINTS[j] for j in names.JOINTS], dtype=float)
+    a = np.radians(yaw_deg)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return np.stack([base @ R.T + [0.1 * t, 0.0, 0.0] for t in range(T)])
+
+
+def test_heading_check_against_turned_and_mirrored_runs():
+    from torchmocap.analysis.evaluate import heading_check
+
+    truth = _standing(yaw_deg=20.0)
+    same = heading_check(truth.copy(), truth)
+    assert same["flipped_frames"] == same["swapped_frames"] == 0 and same["heading_error_deg"]["max"] < 1e-9
+    turned = heading_check(_standing(yaw_deg=50.0), truth)  # 30 degrees off: neither flipped nor swapped
+    assert turned["heading_error_deg"]["mean"] == pytest.approx(30.0) and turned["flipped_frames"] == 0
+    assert turned["swapped_frames"] == 0
+    back = heading_check(_standing(yaw_deg=200.0), truth)  # facing away: left where the right is
+    assert back["heading_error_deg"]["max"] == pytest.approx(180.0)
+    assert back["flipped_frames"] == back["swapped_frames"] == 4
+    mirrored = truth.copy()  # left and right joints exchanged in frames 1 and 2
+    for side in ("shoulder", "elbow", "wrist", "hip", "knee", "ankle"):
+        lj, rj = names.JOINT_INDEX[f"left_{side}"], names.JOINT_INDEX[f"right_{side}"]
+        mirrored[1:3, [lj, rj]] = mirrored[1:3, [rj, lj]]
+    m = heading_check(mirrored, truth)
+    assert m["swapped_frames"] == 2 and m["flipped_frames"] == 2 and m["frames"] == 4
+    # untracked frames are left out
+    mirrored[1] = np.nan
+    assert heading_check(mirrored, truth)["frames"] == 3

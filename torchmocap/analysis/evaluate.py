@@ -145,6 +145,44 @@ def check_frame_times(times: np.ndarray, frames: np.ndarray | None, truth: Mappi
     return frames
 
 
+_SIDES = ("shoulder", "elbow", "wrist", "hip", "knee", "ankle")
+
+
+def _hip_heading(jc: np.ndarray) -> np.ndarray:
+    """(T,) heading (degrees about +Z, from +X) of the pelvis: the horizontal direction at right
+    angles to right hip -> left hip (the subject's left is +Y when facing +X)."""
+    d = jc[:, names.JOINT_INDEX["left_hip"]] - jc[:, names.JOINT_INDEX["right_hip"]]
+    return np.degrees(np.arctan2(-d[:, 0], d[:, 1]))  # forward = (d_y, -d_x): d turned by -90 deg
+
+
+def heading_check(joint_centers: np.ndarray, truth_joints: np.ndarray) -> dict[str, Any]:
+    """Whole-body flips and left/right swaps of a run against truth joints (both (T, J, 3),
+    ``names.JOINTS`` order).
+
+    Returns:
+        ``heading_error_deg`` (mean, max of the absolute per-frame error of the pelvis heading,
+        :func:`_hip_heading`), ``flipped_frames`` (that error above 90 degrees: tracked facing
+        away) and ``swapped_frames`` (frames where, for most of the six left/right joint pairs,
+        the run's left joint lies nearer the truth's right one than its left one), over the frames
+        where both are finite.
+    """
+    used = [names.JOINT_INDEX[f"{s}_{j}"] for s in ("left", "right") for j in _SIDES]
+    ok = np.isfinite(joint_centers[:, used]).all((1, 2)) & np.isfinite(truth_joints[:, used]).all((1, 2))
+    if not ok.any():
+        return {"heading_error_deg": None, "flipped_frames": 0, "swapped_frames": 0, "frames": 0}
+    a, b = joint_centers[ok], truth_joints[ok]
+    e = np.abs((_hip_heading(a) - _hip_heading(b) + 180.0) % 360.0 - 180.0)
+    votes = np.zeros(len(a))
+    for side in _SIDES:
+        lj, rj = names.JOINT_INDEX[f"left_{side}"], names.JOINT_INDEX[f"right_{side}"]
+        same = np.linalg.norm(a[:, lj] - b[:, lj], axis=-1) + np.linalg.norm(a[:, rj] - b[:, rj], axis=-1)
+        cross = np.linalg.norm(a[:, lj] - b[:, rj], axis=-1) + np.linalg.norm(a[:, rj] - b[:, lj], axis=-1)
+        votes += cross < same
+    return {"heading_error_deg": {"mean": float(e.mean()), "max": float(e.max())},
+            "flipped_frames": int((e > 90.0).sum()), "swapped_frames": int((votes > len(_SIDES) / 2).sum()),
+            "frames": int(ok.sum())}
+
+
 def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray], truth: Mapping[str, Any],
                     frames: np.ndarray | None = None, times: np.ndarray | None = None,
                     run: str = "the run") -> dict[str, Any]:
@@ -166,7 +204,8 @@ def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray],
             or frame times do not match the run's (:func:`check_frame_times`).
 
     Returns:
-        a JSON-able dict: ``per_joint`` (mean/RMS mm), ``mean_joint_error_mm``,
+        a JSON-able dict: ``per_joint`` (mean/RMS mm), ``mean_joint_error_mm``, ``heading``
+        (:func:`heading_check`; when the truth has the twelve limb joints),
         ``knee_flexion_error_deg``/``knee_adduction_error_deg`` (mean, sd),
         ``knee_flexion_offset_deg``/``knee_adduction_offset_deg`` (mean of the knees' absolute
         offsets), ``knee_flexion_error_offset_removed_deg``/``knee_adduction_error_offset_removed_deg``
@@ -193,6 +232,10 @@ def evaluate_arrays(joint_centers: np.ndarray, angles: Mapping[str, np.ndarray],
     fin = err[np.isfinite(err)]
     out: dict[str, Any] = {"per_joint": per_joint, "mean_joint_error_mm": float(fin.mean()) if len(fin) else float("nan"),
                            "frames_evaluated": int(np.isfinite(err).all(1).sum())}
+    if set(truth["joint_names"]) >= {f"{s}_{j}" for s in ("left", "right") for j in _SIDES}:
+        full = np.full(joint_centers.shape, np.nan)
+        full[:, idx] = tj
+        out["heading"] = heading_check(joint_centers, full)
     table = [{"joint": j, "mean (mm)": v["mean_mm"], "RMS (mm)": v["rms_mm"], "max (mm)": v["max_mm"]}
              for j, v in per_joint.items()]
     ta = truth.get("angles")

@@ -41,6 +41,7 @@ __all__ = [
     "squat",
     "throw",
     "turn",
+    "pivot",
     "jacks",
     "lunge",
     "rom",
@@ -422,6 +423,59 @@ def turn(
     return b.build("turn", "floor")
 
 
+def pivot(
+    T: int,
+    fps: float = 60.0,
+    duration: float = 2.0,
+    angle_deg: float = 120.0,
+    start_heading_deg: float = 30.0,
+    knee_lift_deg: float = 70.0,
+    arm_adduction_deg: float = 35.0,
+) -> Motion:
+    """A turn in place on the right foot with the left knee lifted and the right arm raised.
+
+    The heading goes from ``start_heading_deg`` through ``angle_deg`` (counter-clockwise seen
+    from above) while the left hip flexes to ``knee_lift_deg`` (the knee a little more) and the
+    right arm rises forwards above shoulder height; the pelvis sways over the stance foot. The
+    subject does not walk, but the centre of volume moves (the lifted thigh, the arm, the sway):
+    a heading taken from the centre's trajectory is wrong here, which is what the motion is for.
+
+    Args:
+        T: number of frames.
+        fps: frames per second.
+        duration: seconds for the whole movement, then held.
+        angle_deg: heading change.
+        start_heading_deg: heading of the first frame (not a yaw hypothesis of the tracker).
+        knee_lift_deg: peak left hip flexion.
+        arm_adduction_deg: shoulder adduction of the relaxed (left) arm from the rest A-pose.
+
+    Returns:
+        a :class:`Motion` with contact ``"floor"``.
+    """
+    b = _Builder(T, fps)
+    u = b.t / duration
+    k = lambda keys: _keyed(keys, u)  # noqa: E731
+    b.heading = start_heading_deg + angle_deg * k([(0, 0), (0.2, 0.05), (0.6, 0.6), (0.85, 0.95), (1.0, 1.0)])
+    lift = k([(0, 0), (0.25, 0.7), (0.45, 1.0), (0.7, 1.0), (0.9, 0.3), (1.0, 0.0)])
+    b.set("left_hip", knee_lift_deg * lift, -5.0 * lift, 0.0)
+    b.set("left_knee", (knee_lift_deg + 20.0) * lift, 0.0, 0.0)
+    b.set("left_ankle", -15.0 * lift, 0.0, 0.0)
+    b.set("right_hip", 5.0 * lift, 4.0 * lift, 0.0)
+    b.set("right_knee", 10.0 * lift, 0.0, 0.0)
+    raise_ = k([(0, 0), (0.3, 0.5), (0.55, 1.0), (0.8, 1.0), (1.0, 0.6)])
+    b.set("right_shoulder", 150.0 * raise_, arm_adduction_deg * (1 - raise_), 0.0)
+    b.set("right_elbow", 20.0 + 10.0 * raise_, 0.0, 0.0)
+    b.set("left_shoulder", 10.0 * lift, arm_adduction_deg - 20.0 * lift, 0.0)
+    b.set("left_elbow", 30.0 + 30.0 * lift, 0.0, 0.0)
+    b.set("pelvis", 5.0 * lift, 0.0, 0.0)
+    b.set("lumbar", -5.0 * raise_, 6.0 * lift, 0.0)
+    # sway over the right (stance) foot, in the pelvis's own frame: its right is -Y turned by the heading
+    h = np.radians(b.heading)
+    b.root[:, 0] = 0.06 * lift * np.sin(h)
+    b.root[:, 1] = -0.06 * lift * np.cos(h)
+    return b.build("pivot", "floor")
+
+
 def jacks(
     T: int,
     fps: float = 60.0,
@@ -571,6 +625,7 @@ MOTIONS: dict[str, Callable[..., Motion]] = {
     "squat": squat,
     "throw": throw,
     "turn": turn,
+    "pivot": pivot,
     "jacks": jacks,
     "lunge": lunge,
     "rom": rom,
