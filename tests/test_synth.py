@@ -293,6 +293,21 @@ class TestMotions:
         total = torch.where(total > math.pi, total - 2 * math.pi, total).sum()
         assert math.degrees(float(total)) == pytest.approx(360.0, abs=1.0)
 
+    def test_pivot_turns_120_degrees_with_a_knee_lifted(self, anny):
+        m = motions.ground(motions.pivot(121, 60.0, duration=2.0), anny)
+        poses = anny.forward_kinematics(m.local_rotations, m.root_translation)
+        fwd = poses[:, 0, :3, 0]
+        ang = torch.rad2deg(torch.atan2(fwd[:, 1], fwd[:, 0]))
+        assert float(ang[0]) == pytest.approx(30.0, abs=0.5) and float(ang[-1]) == pytest.approx(150.0, abs=0.5)
+        J = anny.posed_joints(poses)
+        ji = names.JOINT_INDEX
+        # mid-turn the left knee is lifted above its hip's height minus a thigh (the hip flexed ~70 deg)
+        knee_lift = J[:, ji["left_knee"], 2] - J[0, ji["left_knee"], 2]
+        assert 0.15 < float(knee_lift.max()) < 0.45
+        # the right wrist rises above the head's base (the neck) while the pelvis stays near the origin
+        assert float((J[:, ji["right_wrist"], 2] - J[:, ji["neck"], 2]).max()) > 0.1
+        assert float(poses[:, 0, :2, 3].norm(dim=-1).max()) < 0.15
+
     def test_jacks_raise_the_arms_and_spread_the_feet_in_place(self, anny):
         m = motions.ground(motions.jacks(37, 30.0, period=1.2), anny)
         poses = anny.forward_kinematics(m.local_rotations, m.root_translation)
