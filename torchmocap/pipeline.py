@@ -688,6 +688,11 @@ class Pipeline:
             extra = {"start_poses": start}
             if opts.landmarks.weight > 0:
                 extra.update(anchors=obs, anchor_weights=aw)
+        elif opts.first_frame.init == "auto" and hulls.landmarks is not None and rig is not None:
+            # the segmenter's landmarks, triangulated, give one more start candidate and a vote
+            # on front and back (the face); no anchor term
+            start, _, _, warns = self.landmark_inputs(model, hulls, rig)
+            extra = {"start_poses": start}
         pts, nrm, lab, blend = self.model_points(model)
         jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
         for j, w in opts.terms.joint_weights.items():

@@ -237,6 +237,8 @@ class Tracker:
         init = centroid_alignment(self.points.mean(0).to(dev), centers[f].expand(len(yaws), 3),
                                   torch.tensor(yaws, dtype=dt, device=dev))
         if start_poses is not None:
+            if ff.init == "landmarks":  # the landmarks' start, with their anchors in every frame
+                return start_poses[f][None], ["start pose"]
             init = torch.cat([start_poses[f][None], init])
             sources = ["start pose"] + sources
         return init, sources
@@ -312,11 +314,18 @@ class Tracker:
         best = min(range(len(runs)), key=lambda i: means[i])
         m = margin() if len(runs) > 1 else math.inf
         decided = "fit"
-        if len(runs) > 1 and m < ff.min_margin:
+        h = [float(headings(r[0].poses, self.model_forward)[0]) for r in runs]
+        if len(runs) > 1 and m < ff.decisive_margin and sources[0] == "start pose":
+            # not decided by the fit: a start pose (e.g. from 2D landmarks, which tell front from
+            # back by the face) votes for the kept candidate facing its way
+            h0 = float(headings(init[:1], self.model_forward)[0])
+            near = [angle_between(x, h0) < math.pi / 2 for x in h]
+            if sum(near) == 1:
+                best, decided = near.index(True), "start pose"
+        if len(runs) > 1 and m < ff.min_margin and decided == "fit":
             decided = "ambiguous"
             heading = heading_from_trajectory(centers, usable, ff.min_travel)
-            if heading is not None and ff.init != "landmarks":
-                h = [float(headings(r[0].poses, self.model_forward)[0]) for r in runs]
+            if heading is not None:
                 near = [angle_between(x, heading) < math.pi / 2 for x in h]
                 if sum(near) == 1:
                     best, decided = near.index(True), "trajectory"
