@@ -194,6 +194,26 @@ def frame_flag_column(report) -> list[str]:
     return [";".join(sorted(x)) for x in per]
 
 
+def _start_line(st) -> str:
+    """One line on how the first frame was started (``report.json``'s ``start``)."""
+    how = {"fit": "the fit score", "trajectory": "the trajectory (the scores were too close)",
+           "start pose": "the start pose's vote (the scores were close)",
+           "ambiguous": "nothing: the scores were too close, the window's frames are flagged"}.get(st["decided"], st["decided"])
+    kept = " against ".join(st.get("kept", []))
+    margin = "" if st.get("margin") is None else f", margin {100 * st['margin']:.0f} %"
+    return (f"heading {st['heading_deg']:.0f}° from `{st['chosen']}` ({kept}; {st['window']} frame(s) followed"
+            f"{margin}), decided by {how}")
+
+
+def heading_line(ev) -> str | None:
+    """One line from an evaluation's ``heading`` check, or None without one."""
+    h = ev.get("heading")
+    if not h or not h.get("heading_error_deg"):
+        return None
+    return (f"pelvis heading error max {h['heading_error_deg']['max']:.1f}° (mean {h['heading_error_deg']['mean']:.1f}°), "
+            f"{h['flipped_frames']} frame(s) facing away, {h['swapped_frames']} with left and right swapped")
+
+
 def write_run_folder(out: Path, result, config, capture=None, model=None, truth=None, pipeline=None) -> None:
     """Write every file of the run folder (see the module docstring)."""
     from .io.csv import write_angles_csv, write_joint_centers_csv
@@ -270,7 +290,11 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
              f"- silhouettes: {rep['silhouette_method']}; {_volume_line(rep['grid'])}",
              f"- body model: {rep['model'].get('name')} (stature {rep['model'].get('stature', float('nan')):.3f} m, "
              f"volume {rep['model'].get('volume', float('nan')) * 1000:.1f} L)",
-             f"- device: {rep['device']}", ""]
+             f"- device: {rep['device']}"]
+    st = rep.get("start")
+    if st:
+        lines.append(f"- start (frame {st['frame']}): {_start_line(st)}")
+    lines.append("")
     flags = rep.get("frame_flags") or []
     flagged = sorted({f["frame"] for f in flags})
     lines += ["## Flagged frames", ""]
@@ -317,7 +341,9 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
     if result.angles:
         lines += ["## Knee angles", "", "![knee angles](plots/knee_angles.png)", ""]
     if ev:
-        lines += ["## Accuracy against ground truth", "", markdown_table(ev["table"], floatfmt="{:.2f}"), ""]
+        hl = heading_line(ev)
+        lines += ["## Accuracy against ground truth", ""] + ([f"Heading: {hl}.", ""] if hl else []) + [
+            markdown_table(ev["table"], floatfmt="{:.2f}"), ""]
     if rep.get("overlays"):
         lines += ["## Overlays", ""] + [f"![overlay]({p})" for p in rep["overlays"] if p.endswith(".png")] + [""]
     tim = rep.get("timings_s", {})
@@ -355,6 +381,9 @@ def print_summary(result) -> None:
         for k in ("knee_flexion_error_deg", "knee_adduction_error_deg"):
             if k in ev:
                 print(f"  {k.replace('_', ' '):15s}: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}")
+        hl = heading_line(ev)
+        if hl:
+            print(f"  heading        : {hl}")
     if "frame_flags" in rep:
         from .quality import summarize_flags
 

@@ -313,6 +313,11 @@ def cli_evaluate(run: str, truth: str, out: str | None = None) -> int:
             md.append(f"- knee {comp} error: {ev[k]['mean']:.2f} ± {ev[k]['sd']:.2f}° (each knee's constant "
                       f"offset: {ev[f'knee_{comp}_offset_deg']:.2f}° on average; without it "
                       f"{r['mean']:.2f} ± {r['sd']:.2f}°)")
+    from ..outputs import heading_line
+
+    hl = heading_line(ev)
+    if hl:
+        md.append(f"- heading: {hl}")
     md += ["", markdown_table(ev["table"], floatfmt="{:.2f}"), "", "![errors](joint_errors.png)", ""]
     if (od / "knee_flexion_vs_truth.png").exists():
         md.append("![knee](knee_flexion_vs_truth.png)")
