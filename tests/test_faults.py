@@ -7,7 +7,9 @@ is and with one fault at a time:
 
 - **a covered camera**: cam02's frames 3-5 are black;
 - **a second person crossing**: another body, rendered by the same cameras 0.9 m to the
-  subject's side walking the other way, is pasted over the frames 4-6 of every camera.
+  subject's side walking the other way, is pasted over the frames 4-6 of every camera;
+- **a late camera**: cam03's video lags by LAG frames (its frame t shows frame t - LAG; its first
+  frames repeat frame 0).
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ FAST = ["hull.voxel_size=0.02", "output.overlays=false", "output.plots=false", "
         "track.solve.iterations=8", "track.first_frame.iterations=20"]
 DARK = (3, 4, 5)
 CROSSING = (4, 5, 6)
+LAG = 3
 
 
 def _run(cap: Path, out: Path) -> dict:
@@ -72,7 +75,13 @@ def runs(tmp_path_factory):
             m = cv2.imread(str(p2 / "silhouettes" / cam.name / f.name), cv2.IMREAD_GRAYSCALE) > 127
             img[m] = o[m]  # the second person in front
             cv2.imwrite(str(f), img)
-    return {k: _run(c, root / f"run_{k}") for k, c in (("clean", base), ("dark", dark), ("crossing", crossing))}
+    late = root / "late"
+    shutil.copytree(base, late)
+    files = sorted((base / "images" / "cam03").iterdir())
+    for t, f in enumerate(files):
+        shutil.copyfile(files[max(t - LAG, 0)], late / "images" / "cam03" / f.name)
+    return {k: _run(c, root / f"run_{k}")
+            for k, c in (("clean", base), ("dark", dark), ("crossing", crossing), ("late", late))}
 
 
 def _flagged(rep) -> dict[int, set]:
@@ -114,3 +123,18 @@ def test_a_second_person_is_flagged_without_blaming_a_camera(runs):
     for t in hit:
         assert all(cam is None for _, cam in flagged[t]), flagged[t]
     _clean_frames_tracked_as_well(rep, runs["clean"], CROSSING)
+
+
+def test_a_late_camera_is_named(runs):
+    rep, flagged = runs["late"], _flagged(runs["late"])
+    # cam03's frames 1.. show an earlier frame: the flags are there; the IoU flags all name cam03,
+    # in most frames after the lag (where the body moved in LAG frames); the wrong mask also cuts
+    # the strict hull where it is not overruled, so some frames carry angle flags too (measured
+    # 2026-12-20: IoU flags in 5 of frames 3-9, angle flags in frames 2 and 7)
+    assert set(flagged) <= set(range(1, T)), rep["frame_flags"]
+    iou = {t for t, v in flagged.items() for check, cam in v if check.startswith("iou")}
+    assert all(cam == "cam03" for v in flagged.values() for check, cam in v if check.startswith("iou"))
+    moved = range(LAG, T)
+    assert len([t for t in moved if t in iou]) >= 0.5 * len(moved), rep["frame_flags"]
+    assert {f["camera"] for f in rep["mask_faults"]} == {"cam03"}
+    assert "iou:cam03" in rep["flag_column"][LAG].split(";")

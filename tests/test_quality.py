@@ -36,6 +36,14 @@ def test_a_camera_whose_iou_drops_is_named():
     assert summarize_flags(fl, T) == f"2/{T} (iou cam03: 2)"
 
 
+def test_a_camera_wrong_in_most_frames_is_measured_against_the_others():
+    r = _run()
+    r["iou"][2:, 1] = 0.45  # cam02 wrong from frame 2 on (a late video): its own median is 0.45
+    fl = frame_flags(**r)
+    assert [(f["frame"], f["camera"]) for f in fl] == [(100 + t, "cam02") for t in range(2, T)]
+    assert "the cameras' median 0.90; its own, 0.45" in fl[0]["reason"]
+
+
 def test_a_drop_in_most_cameras_blames_none_of_them():
     r = _run()
     r["iou"][5, :3] = 0.5  # 3 of 4 cameras in frame 105 (a second person crossing)

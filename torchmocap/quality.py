@@ -18,7 +18,8 @@ threshold in :class:`QualityConfig` (the run config's ``quality`` node) or the t
   (:mod:`torchmocap.track.start`; ``track.first_frame.min_margin``): the window's frames may be
   tracked facing the wrong way, left and right swapped;
 - **silhouette IoU** of the posed model against one camera's mask, far below that camera's
-  usual value (a camera covered, a late video, a second person) or below an absolute floor in
+  median over the run, or below the cameras' median when the camera's own is lower (a camera
+  covered for some frames, a late video in all of them), or below an absolute floor in
   every camera (the model does not match the masks at all); when it drops in most cameras at once
   (at least half of them, and at least 3), one ``iou_many`` record without a camera: no camera
   is to blame, something besides the subject is in the masks (a second person crossing);
@@ -142,7 +143,11 @@ def _iou_flags(out, frames, valid, iou, cameras, q: QualityConfig) -> None:
     if iou.size == 0 or not np.isfinite(iou).any():
         return
     with np.errstate(all="ignore"):
-        med = np.nanmedian(np.where(valid[:, None], iou, np.nan), axis=0)  # (C,)
+        own = np.nanmedian(np.where(valid[:, None], iou, np.nan), axis=0)  # (C,)
+    # each camera against its own median, or against the cameras' usual one when its own is lower:
+    # a camera wrong in most frames (a late video) has a low median of its own
+    usual = float(np.nanmedian(own)) if np.isfinite(own).any() else np.nan
+    med = np.where(np.isfinite(own) & (own < usual), usual, own)
     for t in np.nonzero(valid)[0]:
         row = iou[t]
         if not np.isfinite(row).any():
@@ -162,7 +167,10 @@ def _iou_flags(out, frames, valid, iou, cameras, q: QualityConfig) -> None:
             continue
         for c in drop:
             name = cameras[c]
-            _flag(out, frames[t], "iou", f"silhouette IoU {row[c]:.2f} in {name} (its median {med[c]:.2f})", name)
+            ref = (f"its median {own[c]:.2f}" if med[c] == own[c] else
+                   f"the cameras' median {med[c]:.2f}; its own, {own[c]:.2f}, is far below theirs: a late or "
+                   "unsynchronised video, a wrong calibration")
+            _flag(out, frames[t], "iou", f"silhouette IoU {row[c]:.2f} in {name} ({ref})", name)
 
 
 def _angle_flags(out, frames, valid, angles, q: QualityConfig) -> None:
