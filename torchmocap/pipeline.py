@@ -717,8 +717,9 @@ class Pipeline:
             if res is not None and opts.refine.warm_start:
                 # every frame starts from the previous pass's pose: no alignment, no coarse stage
                 kw.update(start_poses=res.soft_poses, warm_start=True)
-            elif res is not None and start is not None:
+            elif res is not None and start is not None and opts.first_frame.init != "landmarks":
                 # the first pass chose the start (its candidates and window): begin where it did
+                # (with landmarks every pass begins from the landmarks' start, as their anchors do)
                 kw["first_pose"] = res.soft_poses[start["frame"]]
             tracker = Tracker(pts, lab, joints, normals=nrm, joint_weights=jw, options=o,
                               hinges=self.hinges(model), limits=self.limits(model), blend=blend)
