@@ -64,11 +64,12 @@ def fit_score(
     finite = torch.isfinite(poses).flatten(1).all(1)
     safe = torch.where(finite[:, None, None, None], poses, torch.eye(4, dtype=poses.dtype, device=poses.device))
     x = transform_points(safe, pts, lab)  # (K, m, 3)
-    d = torch.cdist(x, h.expand(K, -1, -1))  # (K, m, n)
     t2 = tau * tau
-    a = d.min(2).values.pow(2).clamp(max=t2).mean(1)
-    b = d.min(1).values.pow(2).clamp(max=t2).mean(1)
-    return torch.where(finite, a + b, torch.full_like(a, math.inf))
+    out = torch.empty(K, dtype=poses.dtype, device=poses.device)
+    for k in range(K):  # one (m, n) distance matrix at a time (K is a handful of candidates)
+        d = torch.cdist(x[k], h)
+        out[k] = d.min(1).values.pow(2).clamp(max=t2).mean() + d.min(0).values.pow(2).clamp(max=t2).mean()
+    return torch.where(finite, out, torch.full_like(out, math.inf))
 
 
 def headings(poses: torch.Tensor, model_forward=(1.0, 0.0, 0.0)) -> torch.Tensor:

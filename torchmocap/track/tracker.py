@@ -95,12 +95,13 @@ class TrackResult(NamedTuple):
         valid: (T,) bool, the frame was fitted.
         iterations: (T,) long ICP iterations.
         warnings: one line per flagged frame.
-        start: how the first frame was started (None with ``warm_start``): ``frame``,
-            ``candidates`` (source, heading and :func:`~torchmocap.track.start.fit_score` of each
-            start after the first frame's solve), ``kept`` (the ones followed), ``chosen``,
-            ``heading_deg``, ``window`` (frames followed), ``margin`` (relative gap of the mean
-            scores; None with one candidate kept), ``mean_score_mm2`` and ``decided`` (fit,
-            trajectory or ambiguous).
+        start: how the first frame was started (None with ``warm_start`` or ``first_pose``):
+            ``frame``, ``candidates`` (source, heading and :func:`~torchmocap.track.start.fit_score`
+            of each start after the screening stage, or after the first frame's solve when there
+            are at most two), ``kept`` (the ones followed), ``chosen``, ``heading_deg``,
+            ``window`` (frames followed), ``margin`` (relative gap of the mean scores; None with
+            one candidate kept), ``mean_score_mm2`` and ``decided`` (fit, start pose, trajectory
+            or ambiguous).
     """
 
     poses: torch.Tensor
@@ -123,6 +124,14 @@ def _thin_hull(hull, lengths, normals, keep: int):
     idx = torch.arange(0, n, math.ceil(n / keep), device=hull.device)
     out_len = torch.full((1,), idx.numel(), dtype=torch.long if lengths is None else lengths.dtype, device=hull.device)
     return hull[:, idx], out_len, None if normals is None else normals[:, idx], n / idx.numel()
+
+
+def _frame_inputs(f, hull, lengths, hull_normals, anchors, anchor_weights, rays):
+    """Frame ``f``'s one-frame hull, lengths, normals, anchors (points, weights) and contour rays."""
+    L = None if lengths is None else lengths[f:f + 1]
+    Hn = None if hull_normals is None else hull_normals[f:f + 1]
+    A = None if anchors is None else (anchors[f:f + 1].to(hull.device), anchor_weights[f:f + 1].to(hull.device))
+    return hull[f:f + 1], L, Hn, A, None if rays is None else rays.frame(f)
 
 
 def _best_of(sol: PoseSolution) -> PoseSolution:
@@ -260,10 +269,7 @@ class Tracker:
         T = hull.shape[0]
 
         def frame_inputs(f):
-            L = None if lengths is None else lengths[f:f + 1]
-            Hn = None if hull_normals is None else hull_normals[f:f + 1]
-            A = None if anchors is None else (anchors[f:f + 1].to(hull.device), anchor_weights[f:f + 1].to(hull.device))
-            return hull[f:f + 1], L, Hn, A, None if rays is None else rays.frame(f)
+            return _frame_inputs(f, hull, lengths, hull_normals, anchors, anchor_weights, rays)
 
         init, sources = self._first_start(f0, centers, usable, start_poses, warnings)
         H1, L, Hn, A, rf = frame_inputs(f0)
@@ -271,19 +277,21 @@ class Tracker:
             # screen the candidates with the coarse stage alone, on a thinned hull; the two kept
             # ones then get the first frame's full solve
             Hc, Lc, Hnc, stride = _thin_hull(H1, L, Hn, ff.screen_points)
-            gate = max(self.options.solve.max_distance if math.isfinite(self.options.solve.max_distance) else 0.0, 0.3)
-            screened = self._coarse(Hc, Lc, Hnc, init, ff.coarse_iterations, gate, anchors=A, hull_pair_weight=stride)
+            screened = self._coarse(Hc, Lc, Hnc, init, ff.coarse_iterations, self._first_gate(), anchors=A,
+                                    hull_pair_weight=stride)
             score = self._score(screened, hull, lengths, f0)
             head = headings(screened, self.model_forward)
             keep = pick_candidates(score, head)
             sol = self._solve(H1, L, Hn, screened[keep], ff.iterations, self.options.solve.symmetric or ff.symmetric,
                               anchors=A, rays=rf)
             idx = list(range(len(keep)))
+            s0 = self._score(sol.poses, hull, lengths, f0)
         else:
             sol = self._first_frame(H1, L, Hn, init, A, rf)
             score = self._score(sol.poses, hull, lengths, f0)
             head = headings(sol.poses, self.model_forward)
             keep = idx = pick_candidates(torch.where(sol.diverged, torch.full_like(score, math.inf), score), head)
+            s0 = score[idx]
         record = {
             "frame": int(f0),
             "candidates": [{"source": s, "heading_deg": round(math.degrees(float(h)), 1),
@@ -291,7 +299,6 @@ class Tracker:
                            for s, h, c in zip(sources, head, score)],
         }
         runs = [[PoseSolution(*(x[i:i + 1] for x in sol))] for i in idx]
-        s0 = self._score(sol.poses[idx], hull, lengths, f0)
         totals = [math.inf if bool(sol.diverged[i]) else float(s0[n]) for n, i in enumerate(idx)]
 
         def margin():
@@ -331,7 +338,7 @@ class Tracker:
                     best, decided = near.index(True), "trajectory"
         record.update(
             kept=[sources[k] for k in keep], chosen=sources[keep[best]],
-            heading_deg=round(math.degrees(float(headings(runs[best][0].poses, self.model_forward)[0])), 1),
+            heading_deg=round(math.degrees(h[best]), 1),
             window=len(runs[best]), margin=None if not math.isfinite(m) else round(m, 4),
             mean_score_mm2=[round(1e6 * x, 2) if math.isfinite(x) else None for x in means], decided=decided,
         )
@@ -341,6 +348,11 @@ class Tracker:
                 f"scores only {100 * m:.1f} % worse); check the overlays")
         return runs[best], record
 
+    def _first_gate(self) -> float:
+        """The distance gate of the first frame's coarse stage: the solve's own, at least 0.3 m."""
+        d = self.options.solve.max_distance
+        return max(d if math.isfinite(d) else 0.0, 0.3)
+
     def _first_frame(self, H1, L, Hn, init, A, rf) -> PoseSolution:
         """The first frame's solve from its starts ``init`` (K, S, 4, 4)."""
         ff, solve = self.options.first_frame, self.options.solve
@@ -348,8 +360,7 @@ class Tracker:
             # coarse stage from the rough alignment: nearly rigid joints, both matching
             # directions, a wide distance gate and no normal test (a wide basin); the
             # regular soft-joint solve then starts from it
-            gate = max(solve.max_distance if math.isfinite(solve.max_distance) else 0.0, 0.3)
-            init = self._coarse(H1, L, Hn, init, ff.coarse_iterations, gate, anchors=A)
+            init = self._coarse(H1, L, Hn, init, ff.coarse_iterations, self._first_gate(), anchors=A)
         return self._solve(H1, L, Hn, init, ff.iterations, solve.symmetric or ff.symmetric, anchors=A, rays=rf)
 
     def _next_frame(self, H1, L, Hn, prev, prev2, start, A, rf) -> PoseSolution:
@@ -437,8 +448,6 @@ class Tracker:
         pending: list = []  # the start window's solutions, by frame
         start = None
         for f in range(T):
-            L = None if lengths is None else lengths[f:f + 1]
-            Hn = None if hull_normals is None else hull_normals[f:f + 1]
             if not bool(usable[f]):
                 warnings.append(
                     f"frame {f}: {int(counts[f])} usable hull points (need {o.frames.min_points}); "
@@ -446,9 +455,7 @@ class Tracker:
                 )
                 soft[f] = prev if prev is not None else rest
                 continue
-            A = None if anchors is None else (anchors[f:f + 1].to(dev), anchor_weights[f:f + 1].to(dev))
-            H1 = hull[f:f + 1]
-            rf = None if rays is None else rays.frame(f)
+            H1, L, Hn, A, rf = _frame_inputs(f, hull, lengths, hull_normals, anchors, anchor_weights, rays)
             if warm_start and start_poses is not None:
                 sol = self._solve(H1, L, Hn, start_poses[f][None], o.solve.iterations, anchors=A, rays=rf)
             elif f < len(pending):
