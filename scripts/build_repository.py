@@ -5,6 +5,8 @@ Usage:
         [--batch 16] [--upper-arm-ratio 0.186]
     python scripts/build_repository.py --figure [--ansur ../shared/data/anthropometry]
         [--figure-out PNG]  (Figure 2 only, from the existing artefact; no anny needed)
+    python scripts/build_repository.py --shape-space [--samples 600] [--components 60]
+        (the shape space torchmocap/data/shape_space.npz, over the existing repository's topology)
 
 ``--upper-arm-ratio R`` calibrates every model's upper arm with anny's ``measure-upperarm-length``
 local change so that shoulder->elbow = R x stature (0.186: Drillis & Contini / Winter); the
@@ -42,7 +44,22 @@ def main(argv=None) -> int:
                              "(e.g. 0.186, Drillis & Contini / Winter); default: off")
     parser.add_argument("--ansur", type=Path,
                         default=ROOT.parent / "shared" / "data" / "anthropometry")
+    parser.add_argument("--shape-space", action="store_true",
+                        help="write torchmocap/data/shape_space.npz (a PCA over random anny bodies and the "
+                             "repository's) instead of the repository")
+    parser.add_argument("--samples", type=int, default=600, help="random bodies of the shape space")
+    parser.add_argument("--components", type=int, default=60, help="components the shape space keeps")
     args = parser.parse_args(argv)
+    if args.shape_space:
+        from torchmocap.body.build import build_shape_space
+
+        out = ROOT / "torchmocap" / "data" / "shape_space.npz"
+        info = build_shape_space(out, samples=args.samples, components=args.components,
+                                 repository=load_repository(args.out), cache_dir=args.cache, batch_size=args.batch)
+        print(f"wrote {out}: {info['models']} bodies, {info['components']} components "
+              f"({100 * info['explained']:.4f} % of the variance), vertex RMS {info['rms_mm']:.2f} mm, "
+              f"{info['bytes'] / 1e6:.2f} MB, {info['build_s']:.0f} s")
+        return 0
     if args.figure:
         out = args.figure_out
         res = plot_figure2(load_repository(args.out), args.ansur, out)

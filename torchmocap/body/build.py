@@ -36,6 +36,7 @@ no anny. :func:`reference_model_index` picks the model its landmarks are chosen 
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -584,3 +585,209 @@ def fit_phenotype(
     fitted["height"] = float(torch.sigmoid(free[0].detach()))
     fitted["weight"] = float(torch.sigmoid(free[1].detach()))
     return fitted, model_from_phenotype(model, fitted, name="fit")
+
+
+# ---------------------------------------------------------------------------------------------
+# The shape space (a linear basis over anny bodies, shipped as torchmocap/data/shape_space.npz)
+# ---------------------------------------------------------------------------------------------
+
+BODY_CHANGES: tuple[str, ...] = (
+    # trunk and pelvis
+    "stomach-pregnant-incr", "stomach-tone-incr", "pelvis-tone-incr", "buttocks-volume-incr",
+    "breast-volume-vert-up", "breast-dist-incr",
+    "torso-scale-horiz-incr", "torso-scale-depth-incr", "torso-scale-vert-incr", "torso-vshape-incr",
+    "torso-muscle-pectoral-incr", "torso-muscle-dorsi-incr",
+    "measure-waist-circ-incr", "measure-hips-circ-incr", "measure-bust-circ-incr",
+    "measure-underbust-circ-incr", "measure-shoulder-dist-incr", "measure-frontchest-dist-incr",
+    "measure-napetowaist-dist-incr", "measure-waisttohip-dist-incr",
+    "hip-scale-horiz-incr", "hip-scale-depth-incr", "hip-scale-vert-incr", "hip-waist-up",
+    # neck and head
+    "measure-neck-circ-incr", "measure-neck-height-incr", "neck-scale-horiz-incr",
+    "neck-scale-depth-incr", "head-scale-vert-incr", "head-scale-horiz-incr",
+    "head-scale-depth-incr", "head-fat-incr",
+    # arms
+    "measure-upperarm-length-incr", "measure-lowerarm-length-incr", "measure-upperarm-circ-incr",
+    "l-upperarm-fat-incr", "r-upperarm-fat-incr", "l-upperarm-muscle-incr", "r-upperarm-muscle-incr",
+    "l-lowerarm-fat-incr", "r-lowerarm-fat-incr", "l-lowerarm-muscle-incr", "r-lowerarm-muscle-incr",
+    # legs and feet
+    "measure-upperleg-height-incr", "measure-lowerleg-height-incr", "measure-thigh-circ-incr",
+    "measure-knee-circ-incr", "measure-calf-circ-incr", "measure-ankle-circ-incr",
+    "l-upperleg-fat-incr", "r-upperleg-fat-incr", "l-upperleg-muscle-incr", "r-upperleg-muscle-incr",
+    "l-lowerleg-fat-incr", "r-lowerleg-fat-incr", "l-lowerleg-muscle-incr", "r-lowerleg-muscle-incr",
+    "l-foot-scale-incr", "r-foot-scale-incr",
+)
+"""anny local changes of the body (not the face or the fingers) that the shape space samples and
+the benchmark's off-grid subjects use: belly, trunk proportions, limb girths and lengths.
+``l-``/``r-`` pairs are drawn nearly equal (people are close to symmetric)."""
+
+SHAPE_POINT_NAMES: tuple[str, ...] = names.JOINTS + tuple(_LANDMARK_BONE)
+"""The points the shape space carries besides the vertices: the 14 joints, then the distal
+landmarks of :func:`anatomical_frames` (head top, hand ends, toes)."""
+
+
+def load_anny_body(cache_dir: Optional[str | Path] = None):
+    """anny with the repository's topology and the local changes of :data:`BODY_CHANGES`."""
+    try:
+        import anny
+        import anny.paths
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("building the shape space needs anny: pip install anny") from err
+    if cache_dir is not None:
+        anny.paths.set_anny_cache_path(cache_dir)
+    return anny.Anny(topology=ANNY_TOPOLOGY, phenotypes="default", local_changes=list(BODY_CHANGES))
+
+
+_LENGTH_WORDS = ("height", "length", "vert", "dist")
+
+
+def sample_body_parameters(n: int, seed: int, change_sd: float = 0.2,
+                           height: tuple[float, float] = (0.1, 0.65)) -> list[dict[str, float]]:
+    """``n`` random adult bodies: continuous phenotypes and the local changes of :data:`BODY_CHANGES`.
+
+    Half men, half women (anny ``gender`` within 0.1 of 0 or 1); ``age`` 0.77–0.85 (anny's
+    18–~70 y); ``muscle``, ``weight`` uniform in [0, 1]; ``height`` uniform in ``height``;
+    ``proportions`` in [0.25, 0.75]; every local change N(0, ``change_sd``) clipped to [−1, 1]
+    (half that SD for the lengths: ``height``, ``length``, ``vert``, ``dist`` changes), the right
+    side of an ``l-``/``r-`` pair within ±0.05 of the left.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        female = i % 2 == 1
+        p = dict(gender=float(1 - rng.uniform(0, 0.1) if female else rng.uniform(0, 0.1)),
+                 age=float(rng.uniform(0.77, 0.85)), muscle=float(rng.uniform()),
+                 weight=float(rng.uniform()), height=float(rng.uniform(*height)),
+                 proportions=float(rng.uniform(0.25, 0.75)))
+        for c in BODY_CHANGES:
+            if c.startswith("r-") and "l-" + c[2:] in p:
+                p[c] = float(np.clip(p["l-" + c[2:]] + rng.uniform(-0.05, 0.05), -1, 1))
+            else:
+                sd = change_sd * (0.5 if any(w in c for w in _LENGTH_WORDS) else 1.0)
+                p[c] = float(np.clip(rng.normal(0, sd), -1, 1))
+        out.append(p)
+    return out
+
+
+def body_rest(model, parameters: Sequence[dict[str, float]], batch_size: int = 16
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rest vertices (B, V, 3) and :data:`SHAPE_POINT_NAMES` points (B, P, 3), float64, in the
+    torchmocap rest frame, of bodies given as phenotype + local-change dicts (``model`` from
+    :func:`load_anny_body`; missing phenotypes are 0.5, missing changes 0)."""
+    bone = {b: i for i, b in enumerate(model.bone_labels)}
+    idx = [bone[JOINT_BONE[j]] for j in names.JOINTS] + [bone[b] for b in _LANDMARK_BONE.values()]
+    P = _phenotype_tensor(model, parameters)
+    labels = list(getattr(model, "local_change_labels", []) or [])
+    unknown = {k for p in parameters for k in p} - set(PHENOTYPE_NAMES) - set(labels)
+    if unknown:
+        raise ValueError(f"anny model lacks the local changes {sorted(unknown)} (load it with load_anny_body())")
+    L = torch.tensor([[float(p.get(c, 0.0)) for c in labels] for p in parameters], dtype=P.dtype)
+    empty = P.new_zeros(1, 0)
+    vs, ps = [], []
+    with torch.no_grad():
+        for s in range(0, len(P), batch_size):
+            coeffs = model._get_phenotype_blendshape_coefficients(P[s:s + batch_size], L[s:s + batch_size], empty)
+            rest = model.get_rest_model(coeffs)
+            verts, heads = rest["rest_vertices"].to(torch.float64), rest["rest_bone_heads"].to(torch.float64)
+            hip_mid = 0.5 * (heads[:, bone["upperleg01.L"]] + heads[:, bone["upperleg01.R"]])
+            verts, heads = anny_to_world(verts, heads, hip_mid)
+            vs.append(verts)
+            ps.append(heads[:, idx])
+    return torch.cat(vs), torch.cat(ps)
+
+
+def body_model(model, parameters: dict[str, float], name: str = "anny_body",
+               dtype: torch.dtype = torch.float64) -> ArticulatedModel:
+    """One off-grid :class:`ArticulatedModel` straight from anny (phenotype and local changes;
+    ``model`` from :func:`load_anny_body`), with anny's own joints."""
+    verts, pts = body_rest(model, [parameters], batch_size=1)
+    J = len(names.JOINTS)
+    lms = {k: pts[:, J + i] for i, k in enumerate(_LANDMARK_BONE)}
+    frames = anatomical_frames(pts[:, :J], lms)
+    weights = segment_skin_weights(model)
+    faces = model.faces.long()
+    return ArticulatedModel(
+        vertices=verts[0].to(dtype), faces=faces, labels=weights.argmax(1),
+        skin_weights=weights.to(dtype), joints=pts[0, :J].to(dtype), rest_frames=frames[0].to(dtype),
+        stature=float(stature(verts)[0]), volume=float(mesh_volume(verts, faces)[0]),
+        sex="female" if parameters.get("gender", 0.5) > 0.5 else "male",
+        phenotype={k: float(v) for k, v in parameters.items()}, name=name)
+
+
+def build_shape_space(
+    path: str | Path,
+    samples: int = 600,
+    components: int = 40,
+    seed: int = 0,
+    stature_range: tuple[float, float] = (1.42, 2.05),
+    repository=None,
+    cache_dir: Optional[str | Path] = None,
+    batch_size: int = 16,
+) -> dict[str, float]:
+    """Write the shape space: a PCA over anny bodies of the vertices **and** the joints and frame
+    landmarks (:data:`SHAPE_POINT_NAMES`), so the chain moves with the shape.
+
+    The bodies are the repository's grid plus ``samples`` random ones
+    (:func:`sample_body_parameters`, seed ``seed``, the first ``samples`` whose stature is in
+    ``stature_range``). Components are stored as float16 multiples of
+    their standard deviation (a coefficient of 1 is one SD), the mean in float64; the repository
+    models' coefficients (least squares) and the random bodies' coefficients and parameters are
+    stored for priors and tests. See :mod:`torchmocap.body.shape_space`.
+
+    Returns:
+        ``models``, ``components``, ``bytes``, ``explained`` (variance fraction kept),
+        ``rms_mm`` (the vertices' reconstruction RMS over the bodies), ``build_s``.
+    """
+    from torchmocap.body.repository import load_repository
+
+    t0 = time.perf_counter()
+    repo = repository if repository is not None else load_repository()
+    model = load_anny_body(cache_dir)
+    params = sample_body_parameters(2 * samples, seed)
+    verts, pts = body_rest(model, params, batch_size)
+    s = stature(verts)
+    keep = torch.nonzero((s >= stature_range[0]) & (s <= stature_range[1])).flatten()[:samples]
+    if len(keep) < samples:
+        raise RuntimeError(f"only {len(keep)} of {2 * samples} random bodies within {stature_range} m")
+    params = [params[int(i)] for i in keep]
+    verts, pts = verts[keep], pts[keep]
+    grid = [dict(zip(repo.phenotype_names, map(float, row))) for row in repo.phenotype]
+    gv, gp = body_rest(model, grid, batch_size)
+    V = verts.shape[1]
+    X = torch.cat([torch.cat([verts, gv]).flatten(1), torch.cat([pts, gp]).flatten(1)], 1)
+    mean = X.mean(0)
+    U, S, Vh = torch.linalg.svd(X - mean, full_matrices=False)
+    n = X.shape[0]
+    sd = S / math.sqrt(n - 1)
+    K = int(components)
+    basis = (Vh[:K] * sd[:K, None])  # (K, D): one SD per coefficient
+    basis16 = basis.to(torch.float16)
+    b64 = basis16.to(torch.float64)
+    coeffs = torch.linalg.lstsq(b64.T, (X - mean).T).solution.T  # (n, K)
+    recon = mean + coeffs @ b64
+    rms = float(((recon - X)[:, :3 * V].reshape(n, V, 3).norm(dim=-1) ** 2).mean().sqrt())
+    repo_x = torch.cat([torch.from_numpy(repo.vertices_q.astype(np.float64) * repo.vertex_quantum).flatten(1),
+                        torch.cat([torch.from_numpy(repo.joints), gp[:, len(names.JOINTS):]], 1).flatten(1)], 1)
+    repo_c = torch.linalg.lstsq(b64.T, (repo_x - mean).T).solution.T
+    import anny
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pnames = PHENOTYPE_NAMES + BODY_CHANGES
+    np.savez_compressed(
+        path,
+        format_version=np.int32(1),
+        num_vertices=np.int64(V),
+        mean=mean.numpy(),
+        components=basis16.numpy(),
+        point_names=np.array(SHAPE_POINT_NAMES),
+        repository_coefficients=repo_c.numpy().astype(np.float32),
+        sample_coefficients=coeffs[:samples].numpy().astype(np.float32),
+        sample_parameters=np.array([[p.get(k, 0.0) for k in pnames] for p in params], dtype=np.float32),
+        parameter_names=np.array(pnames),
+        singular_sd=sd[: min(len(sd), 4 * K)].numpy(),
+        source=np.array(f"anny {anny.__version__}, topology {ANNY_TOPOLOGY}, {samples} random bodies "
+                        f"(seed {seed}) + the {len(repo)} repository phenotypes, {K} components"),
+    )
+    explained = float((sd[:K] ** 2).sum() / (sd ** 2).sum())
+    return dict(models=n, components=K, bytes=path.stat().st_size, explained=explained,
+                rms_mm=1000 * rms, build_s=time.perf_counter() - t0)
