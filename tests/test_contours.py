@@ -129,8 +129,9 @@ def test_rays_off_the_hull_are_dropped():
 
 def test_contour_pixels_match_a_plain_reference():
     """Every foreground pixel with a background 4-neighbour inside the image, in raster order,
-    shifted half a pixel along the normalised sum of the unit offsets to its background
-    8-neighbours: a loop over pixels against the vectorised, cropped extraction."""
+    shifted along the normalised sum o of the unit offsets to its background 8-neighbours by
+    max(|o_x|, |o_y|) / 2 (the straight edge's expected place): a loop over pixels against the
+    vectorised, cropped extraction."""
     import numpy as np
 
     rig = ring_rig(2, size=(40, 30))
@@ -154,12 +155,40 @@ def test_contour_pixels_match_a_plain_reference():
                 o = np.sum([np.array([dx, dy]) / np.hypot(dx, dy) for dx, dy in bg], 0)
                 if np.hypot(*o) < 1e-3:
                     continue
-                px.append(np.array([x, y]) + 0.5 * o / np.hypot(*o))
+                u = o / np.hypot(*o)
+                px.append(np.array([x, y]) + 0.5 * np.abs(u).max() * u)
         ref = torch.tensor(np.array(px))
         _, d = rig.select([c]).pixel_to_ray(ref[None])
         got = rays.dirs[0, rays.camera[0] == c]
         assert got.shape == d[0].shape
         torch.testing.assert_close(got, d[0])
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 17.0, 45.0, 62.0])
+def test_rays_lie_on_a_straight_edge(angle_deg):
+    """Half-plane masks (pixels whose centre satisfies n·x < c) at any angle, the edge at 40
+    offsets spread over 10 of the pixel lattice's periods along a diagonal: the contour rays, projected back into the image, lie on the true edge line
+    on average (to 0.03 px; half a pixel outwards, the former placement, is 0.15 px out on a
+    diagonal) and never more than 0.75 px off."""
+    import math
+
+    rig = ring_rig(1, size=(120, 90))
+    a = math.radians(angle_deg)
+    n = torch.tensor([math.cos(a), math.sin(a)], dtype=F64)
+    ys, xs = torch.meshgrid(torch.arange(90, dtype=F64), torch.arange(120, dtype=F64), indexing="ij")
+    ds = []
+    for k in range(40):
+        c = float(n @ torch.tensor([57.0, 42.0], dtype=F64)) + (k + 0.5) / 40 * 10 / math.sqrt(2)
+        m = (xs * n[0] + ys * n[1]) < c
+        rays = contour_rays(m[None, None], rig, max_per_camera=10000)
+        ok = rays.valid[0]
+        uv = rig.project(rays.origins[0][ok] + rays.dirs[0][ok])[0][0]
+        inner = (uv[:, 0] > 2) & (uv[:, 0] < 117) & (uv[:, 1] > 2) & (uv[:, 1] < 87)  # off the border
+        assert int(inner.sum()) > 30
+        ds.append(uv[inner] @ n - c)
+    d = torch.cat(ds)
+    assert abs(float(d.mean())) < 0.03
+    assert float(d.abs().max()) < 0.75
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -132,7 +132,10 @@ def contour_rays(masks: torch.Tensor, rig: CameraRig, max_per_camera: int = 100)
                 n = max_per_camera
             o = torch.stack([ox[ys - y0, xs - x0], oy[ys - y0, xs - x0]], -1).to(dev, dt)
             o = o / o.norm(dim=-1, keepdim=True)
-            px = torch.stack([xs, ys], -1).to(dev, dt) + 0.5 * o
+            # the edge's expected place: a straight edge with outward normal o passes an edge
+            # pixel's centre at a distance uniform in [0, max(|o_x|, |o_y|)) (one 4-neighbour step
+            # along o crosses it), so half that, not half a pixel (0.35 px on a diagonal)
+            px = torch.stack([xs, ys], -1).to(dev, dt) + 0.5 * o.abs().amax(-1, keepdim=True) * o
             both = torch.cat([px, px + o])  # the edge, and one pixel further out
             org, d = cam.pixel_to_ray(both[None])
             d0, d1 = d[0, :n], d[0, n:]
