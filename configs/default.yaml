@@ -53,6 +53,29 @@ body:
   scale_to_stature: true
   max_scale: 0.08
   min_skin_weight: 0.0
+  fit: shape
+  shape:
+    components: 40
+    w_ray: 1.0
+    w_hull: 0.2
+    w_hull_back: 0.0
+    w_joint: 1.0
+    w_prior: 0.005
+    scale_sd: 0.02
+    max_distance: 0.05
+    ray_max_cos: 0.3
+    ray_window: 0.01
+    vertices: 3000
+    hull_points: 3000
+    stature_sd: 0.005
+    mass_sd: 0.03
+    frames: 6
+    rounds: 3
+    steps: 2
+    pose_joint_scale: 1.0
+    chain: repass
+  stature: null
+  mass: null
   hull_volume_factor: 1.15
 track:
   solve:

@@ -285,9 +285,30 @@ def case_demo(request, tmp_path, variant):
     assert "joint error" in stdout and list((old / "overlays").glob("*.png"))
 
 
+def case_subject(request, tmp_path, variant):
+    """``torchmocap subject --capture TRIAL --out S.npz [overrides]`` fits the body (with the lab's
+    stature given), then ``torchmocap run ... --subject S.npz`` tracks with it, as the README shows."""
+    from torchmocap.body.subject import load_subject
+
+    cap, _ = request.getfixturevalue("capture")
+    truth = json.loads((cap / "subject.json").read_text())["stature_m"]
+    sub = tmp_path / "anna.npz"
+    stdout = _ok(run_torchmocap("subject", "--capture", cap, "--out", sub, *FAST, f"body.stature={truth:.3f}"))
+    assert f"subject        : {sub}" in stdout and (tmp_path / "anna_run" / "report.json").is_file()
+    s = load_subject(sub)
+    assert s.stature == pytest.approx(truth, abs=0.006)  # the lab's stature constrains the fit (SD 5 mm)
+    out = tmp_path / "walk"
+    stdout = _ok(run_torchmocap("run", "--capture", cap, "--out", out, "--subject", sub, *FAST))
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["model"]["subject"] == str(sub) and rep["model"]["stature"] == pytest.approx(s.stature, abs=2e-3)
+    np.testing.assert_allclose(np.load(out / "segment_poses.npz")["rest_joints"], s.joints, atol=1e-6)
+    assert f"from {sub}" in stdout
+
+
 CASES = {
     "synth": case_synth, "run": case_run, "evaluate": case_evaluate, "calib show": case_calib_show,
     "calib convert": case_calib_convert, "angles": case_angles, "compare": case_compare, "demo": case_demo,
+    "subject": case_subject,
 }
 VARIANTS = {"calib show": ["synth", "qca"], "calib convert": ["synth", "qca"]}
 PARAMS = [pytest.param(c, v, id=f"{c}-{v}" if v else c) for c in CASES for v in VARIANTS.get(c, [None])]
@@ -321,7 +342,7 @@ def _parser_commands() -> set[str]:
 
 def test_readme_commands_are_all_tested():
     documented = readme_commands((REPO / "README.md").read_text())
-    assert {"demo", "run", "synth", "evaluate", "calib show", "calib convert", "angles", "compare"} <= documented
+    assert {"demo", "run", "synth", "evaluate", "calib show", "calib convert", "angles", "compare", "subject"} <= documented
     assert not documented - set(CASES), f"documented in README.md without a case in test_documented_command: " \
                                          f"{sorted(documented - set(CASES))}"
     # and every command the parser knows is documented, tested and given a bad input below
@@ -347,6 +368,7 @@ def _non_empty(tmp_path) -> Path:
 BAD_INPUT = {
     "demo": lambda p: (["demo", "--out", _non_empty(p)], "old"),  # refused: not empty, no --overwrite
     "run": lambda p: (["run", "--capture", p / "no_capture", "--out", p / "r"], "no_capture"),
+    "subject": lambda p: (["subject", "--capture", p / "no_capture", "--out", p / "s.npz"], "no_capture"),
     "synth": lambda p: (["synth", "--out", p / "c", "--subject", "mannequin", "--frames", 1, "--cameras", 1,
                          "--bvh", p / "no_walk.bvh"], "no_walk.bvh"),
     "evaluate": lambda p: (["evaluate", "--run", p / "no_run", "--truth", p / "truth.csv"], "no_run"),

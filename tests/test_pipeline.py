@@ -124,8 +124,18 @@ def test_run_writes_every_file(run_folder, capture):
 
     from torchmocap.body import load_repository
 
-    body = load_repository().model(int(rep["model"]["selected"])).double()
-    assert body.name == model
+    from torchmocap.body.shape_space import load_shape_space
+
+    selected = load_repository().model(int(rep["model"]["selected"])).double()
+    fit = rep["model"]["fit"]  # the default: the shape fitted to the capture, from the selected model
+    assert rep["model"]["selected_name"] == selected.name and model == f"fitted ({selected.name})"
+    body = load_shape_space().model(torch.tensor(fit["coefficients"]), fit["scale"], dtype=torch.float64)
+    assert fit["stature"] == pytest.approx(float(body.stature)) and fit["volume"] == pytest.approx(float(body.volume))
+    # subject.npz: that body and the joints the last pass tracked with
+    from torchmocap.body.subject import load_subject
+
+    subj = load_subject(out / "subject.npz")
+    np.testing.assert_allclose(subj.coefficients, fit["coefficients"])
     posed = body.posed_joints(torch.as_tensor(poses)).numpy()
     # the CSV holds the midpoints of the two segments' predictions of each (possibly refined)
     # joint, so the repository joints carried by the poses lie near them, not on them (measured
@@ -138,7 +148,8 @@ def test_run_writes_every_file(run_folder, capture):
     pairs = np.asarray(names.JOINT_PAIRS)
     pred = np.einsum("tjpik,jpk->tjpi", soft[:, :, :3, :3][:, pairs], np.stack([q, q], 1)) + soft[:, :, :3, 3][:, pairs]
     np.testing.assert_allclose(0.5 * (pred[:, :, 0] + pred[:, :, 1]), jc, rtol=0, atol=1e-6)
-    assert np.abs(q - body.joints.numpy()).max() > 1e-4  # the refined joints, not the repository's
+    assert np.abs(q - body.joints.numpy()).max() > 1e-4  # the refined joints, not the fitted body's own
+    np.testing.assert_allclose(subj.joints, q)
     assert set(rep["joint_mismatch_m"]) == set(names.JOINTS)
     assert len(rep["residual_rms_m"]) == T and all(np.isfinite(rep["residual_rms_m"]))
     # frame_flags: the angle check flags exactly the frames whose angles.csv values leave the

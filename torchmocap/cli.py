@@ -40,8 +40,18 @@ def _cmd_run(a: argparse.Namespace) -> int:
     from .pipeline import cli_run
 
     config, overrides = split_run_arguments(a.args)
+    if a.subject is not None:
+        overrides = [*overrides, f"body.subject={a.subject}"]
     return cli_run(config=config, captures=a.capture, out=a.out, overrides=overrides,
                    overwrite=a.overwrite, device=a.device)
+
+
+def _cmd_subject(a: argparse.Namespace) -> int:
+    from .pipeline import cli_subject
+
+    config, overrides = split_run_arguments(a.args)
+    return cli_subject(config=config, capture=a.capture, out=a.out, run_out=a.run_out, overrides=overrides,
+                       overwrite=a.overwrite, device=a.device)
 
 
 def _cmd_synth(a: argparse.Namespace) -> int:
@@ -109,7 +119,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true",
                    help="replace an existing run folder (its old contents, evaluation/ and compare/ "
                         "included, are deleted first)")
+    r.add_argument("--subject", default=None,
+                   help="a subject.npz (torchmocap subject, or a run folder's): track with that body and its "
+                        "joints, as they are (config key body.subject)")
     r.set_defaults(func=_cmd_run)
+
+    sj = sub.add_parser("subject", help="fit a subject's body and joints on a calibration trial -> subject.npz")
+    sj.add_argument("args", nargs="*", default=[], metavar="[CONFIG.yaml] [key=value ...]",
+                    help="an optional config YAML and dotted overrides, as for run (e.g. body.stature=1.78)")
+    sj.add_argument("--capture", required=True, help="the calibration trial's capture folder (a range of motion)")
+    sj.add_argument("--out", required=True, help="the subject file to write (.npz)")
+    sj.add_argument("--run-out", default=None,
+                    help="run folder of the calibration trial (default: next to --out, <name>_run)")
+    sj.add_argument("--device", default=None, help="cpu or cuda (overrides the config's device)")
+    sj.add_argument("--overwrite", action="store_true", help="replace an existing --out and run folder")
+    sj.set_defaults(func=_cmd_subject)
 
     s = sub.add_parser("synth", help="write a synthetic capture folder with ground truth")
     from .synthetic.synth import add_synth_arguments
@@ -169,7 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # config and overrides of ``run`` placed after its options come back as extras: take them.
     args, extra = parser.parse_known_args(argv)
     if extra:
-        if args.command != "run" or any(x.startswith("-") for x in extra):
+        if args.command not in ("run", "subject") or any(x.startswith("-") for x in extra):
             parser.error("unrecognized arguments: " + " ".join(extra))
         args.args = list(args.args) + extra
     func: Callable[[argparse.Namespace], int] = args.func

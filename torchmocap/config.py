@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .errors import ConfigError
+from .body.shape_fit import ShapeFitConfig
 from .quality import QualityConfig
 from .track.options import TrackOptions
 
@@ -150,6 +151,22 @@ class BodyConfig:
     segment (0 = the whole surface). With rigid points (``track.terms.skinning: false``) a high
     value keeps the skin that blends between segments out, for the soft joints to absorb; with
     skinning the blended skin is modelled (measurements: docs/tracking.md)."""
+    fit: str = "shape"
+    """``shape``: after the first tracking pass, fit the subject's own shape (the shape space's
+    coefficients and a scale, :mod:`torchmocap.body.shape_fit`) to the contour rays, the hull
+    surface and the chain of ``shape.frames`` frames, starting from the selected model; the
+    later passes track the fitted body. ``none``: the selected (scaled) repository model."""
+    shape: ShapeFitConfig = field(default_factory=ShapeFitConfig)
+    """Options of ``fit: shape`` (:class:`~torchmocap.body.shape_fit.ShapeFitConfig`)."""
+    subject: Optional[str] = None
+    """A ``subject.npz`` (``torchmocap subject``, or any run folder's): track with that body and its
+    joints as they are (no selection, scaling, shape fit or joint refinement); ``--subject`` of
+    ``torchmocap run``."""
+    stature: Optional[float] = None
+    """The subject's measured stature (m), when the lab knows it: constrains the shape fit."""
+    mass: Optional[float] = None
+    """The subject's body mass (kg), when known: constrains the shape fit's volume
+    (mass / :data:`~torchmocap.body.shape_fit.BODY_DENSITY`)."""
     hull_volume_factor: Any = 1.15
     """The hull's volume is divided by this before matching it to model volumes: a visual hull
     over-estimates the body, more with fewer cameras. ``auto``: by camera count from
@@ -333,6 +350,8 @@ def validate(cfg: RunConfig) -> None:
         "silhouettes.method": (cfg.silhouettes.method, ("auto", "masks", "plate", "median", "mediapipe")),
         "calibration.refine": (cfg.calibration.refine, ("none", "landmarks")),
         "capture.aspect": (cfg.capture.aspect, ASPECT_RULES),
+        "body.fit": (cfg.body.fit, ("none", "shape")),
+        "body.shape.chain": (cfg.body.shape.chain, ("repass", "offsets", "none")),
     }
     for key, (val, ok) in choices.items():
         if val not in ok:
@@ -354,6 +373,15 @@ def validate(cfg: RunConfig) -> None:
     mb = cfg.hull.max_background_views
     if mb != "auto" and (isinstance(mb, bool) or not isinstance(mb, int) or mb < 0):
         raise ConfigError(f"config key 'hull.max_background_views': expected 'auto' or an integer >= 0, got {mb!r}")
+    for key in ("stature", "mass"):
+        val = getattr(cfg.body, key)
+        if val is not None and not (isinstance(val, (int, float)) and val > 0):
+            raise ConfigError(f"config key 'body.{key}': expected a positive number or null, got {val!r}")
+    if cfg.body.stature is not None and not 0.5 < cfg.body.stature < 2.6:
+        raise ConfigError(f"config key 'body.stature' is in metres: {cfg.body.stature} is not a human stature")
+    sh = cfg.body.shape
+    if sh.components < 1 or sh.frames < 1 or sh.rounds < 0 or sh.steps < 1:
+        raise ConfigError("config keys 'body.shape.components', 'frames' and 'steps' must be >= 1, 'rounds' >= 0")
     hf = cfg.body.hull_volume_factor
     if hf != "auto" and (isinstance(hf, bool) or not isinstance(hf, (int, float)) or not hf > 0):
         raise ConfigError(f"config key 'body.hull_volume_factor': expected 'auto' or a positive number, got {hf!r}")

@@ -12,6 +12,7 @@ Layout (see ``docs/run_folder.md``)::
     report.md           the report with PNG plots (plots/)
     overlays/           the tracked model over camera frames
     config.yaml         the resolved configuration (reproduces the run)
+    subject.npz         the tracked body: shape coefficients, scale, rest joints (``--subject``)
     calibration_refined.toml  the turned cameras, when ``calibration.refine`` is on
 """
 from __future__ import annotations
@@ -236,6 +237,10 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
                         frames=np.asarray(rep["frames"]), segments=np.array(names.SEGMENTS),
                         model=np.array(result.model_name), **extra)
     save_config(config, out / "config.yaml")
+    if getattr(result, "subject", None) is not None:
+        from .body.subject import save_subject
+
+        save_subject(out / "subject.npz", result.subject)
     overlays: list[Path] = []
     if config.output.overlays and capture is not None and model is not None and pipeline is not None:
         from .utils import torch_threads
@@ -256,6 +261,19 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
     write_json(out / "report.json", rep)
     if config.output.plots:
         write_report_md(out, result, truth_angles=truth_angles)
+
+
+def body_line(m: dict) -> str:
+    """The tracked body in one line (``report.json``'s ``model``): the fitted shape and what it
+    started from, or the selected model, or the given subject."""
+    nan = float("nan")
+    fit = m.get("fit")
+    if fit:
+        return (f"shape fitted to the capture: stature {fit['stature']:.3f} m, volume {1000 * fit['volume']:.1f} L, "
+                f"hip width {1000 * fit['hip_width']:.0f} mm ({fit['components']} coefficients, scale "
+                f"{fit['scale']:.3f}; from {m.get('selected_name')}, stature {m.get('stature', nan):.3f} m)")
+    text = f"{m.get('name')} (stature {m.get('stature', nan):.3f} m, volume {1000 * m.get('volume', nan):.1f} L)"
+    return text + (f", from {m['subject']}" if m.get("subject") else "")
 
 
 def _volume_line(g: dict) -> str:
@@ -288,8 +306,7 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
     lines = ["# torchmocap run report", "", f"- capture: `{rep['capture']}`",
              f"- frames: {len(t)} ({int(valid.sum())} tracked), {rep['fps']:.3g} fps, cameras: {', '.join(rep['cameras'])}",
              f"- silhouettes: {rep['silhouette_method']}; {_volume_line(rep['grid'])}",
-             f"- body model: {rep['model'].get('name')} (stature {rep['model'].get('stature', float('nan')):.3f} m, "
-             f"volume {rep['model'].get('volume', float('nan')) * 1000:.1f} L)",
+             f"- body: {body_line(rep['model'])}",
              f"- device: {rep['device']}"]
     st = rep.get("start")
     if st:
@@ -363,7 +380,7 @@ def print_summary(result) -> None:
     r = r[np.isfinite(r)]
     print(f"\ntorchmocap run: {rep['capture']} -> {result.out}")
     print(f"  frames tracked : {int(valid.sum())}/{len(valid)}")
-    print(f"  body model     : {rep['model'].get('name')} (stature {rep['model'].get('stature', 0):.3f} m)")
+    print(f"  body           : {body_line(rep['model'])}")
     if len(r):
         print(f"  residual RMS   : {1000 * r.mean():.1f} mm (mean)")
     ious = ", ".join(f"{c} {v:.3f}" for c, v in rep["silhouette_iou_mean"].items() if v is not None)

@@ -111,6 +111,9 @@ class RunResult:
     rest_joints: Optional[np.ndarray] = None
     """(J, 3) the model's rest joints as tracking used them (scaled, and refined by ``track.refine``):
     ``joint_centers`` are the midpoints of ``soft_poses``' two predictions of each."""
+    subject: Optional[Any] = None
+    """The tracked body and its joints (:class:`~torchmocap.body.subject.Subject`), the run folder's
+    ``subject.npz``."""
 
 
 def _mediapipe_installed() -> bool:
@@ -512,6 +515,15 @@ class Pipeline:
         """
         b = self.config.body
         info: dict[str, Any] = {}
+        if b.subject is not None:
+            from .body.subject import load_subject
+
+            sub = load_subject(b.subject)
+            model = sub.model(self.shape_space, dtype=self.dtype, device=self.device, name=f"subject {Path(b.subject).name}")
+            info.update(reason="body.subject set", subject=str(b.subject), subject_source=sub.source,
+                        name=model.name, stature=float(model.stature), volume=float(model.volume), sex=model.sex,
+                        hip_width=sub.hip_width)
+            return model, info
         if b.model is not None:
             repo = self.repository
             idx = int(b.model)
@@ -584,7 +596,7 @@ class Pipeline:
         """
         b = self.config.body
         v = hulls.valid.cpu().numpy()
-        if not b.scale_to_stature or not v.any():
+        if not b.scale_to_stature or not v.any() or b.subject is not None:
             return model
         first = np.nonzero(v)[0][: max(b.select_frames, 1)]
         top = float(hulls.top.cpu().numpy()[first].max())
@@ -668,12 +680,15 @@ class Pipeline:
 
         return model_limits(model.rest_frames.to(self.device, self.dtype), self.config.track.terms)
 
-    def track(self, model, hulls: HullSequence, rig: CameraRig | None = None):
+    def track(self, model, hulls: HullSequence, rig: CameraRig | None = None, scale: float = 1.0):
         """Track the model through the hull sequence (:class:`~torchmocap.track.tracker.TrackResult`).
 
         ``rig`` (the capture's cameras) is needed with ``track.first_frame.init=landmarks``; the
         warnings of the landmark triangulation come first in the result's ``warnings``. The joints
-        the last pass tracked with (refined by ``track.refine``) are ``self.tracked_joints``.
+        the last pass tracked with (refined by ``track.refine``) are ``self.tracked_joints``. With
+        ``body.fit=shape`` the passes after the first track the body fitted to the capture
+        (:meth:`fit_shape`; ``scale``: the one :meth:`scale_model` gave ``model``), which is then
+        ``self.tracked_model`` and its record ``self.shape_fit``.
         """
         from .track import Tracker, functional_joints
 
@@ -699,9 +714,28 @@ class Pipeline:
             jw[names.JOINT_INDEX[j]] = float(w)
         joints = model.joints.to(self.device, self.dtype)
         res = start = None
-        passes = 1 + opts.refine.passes
+        fixed = self.config.body.subject is not None  # the subject's body and joints, as they are
+        fit = self.config.body.fit == "shape" and not fixed
+        chain = self.config.body.shape.chain
+        # with a shape fit, one more loose pass: the fitted body's own segments, whose relative
+        # motion then refines the joints (chain=repass)
+        passes = 1 + opts.refine.passes + (1 if fit and chain == "repass" and opts.refine.passes > 0 else 0)
+        passes = max(passes, 2) if fit else passes
+        self.tracked_model, self.shape_fit = model, None
         for p in range(passes):
-            if res is not None:
+            if res is not None and p == 1 and fit:
+                # the subject's own shape, from the first pass's poses; the later passes track it
+                # (body.shape.chain: how the joints are then refined from the motion)
+                delta = None
+                if opts.refine.passes > 0 and chain == "offsets":
+                    delta = functional_joints(res.soft_poses, joints, res.valid, opts.refine.joint_prior) - joints
+                model, self.shape_fit = self.fit_shape(model, res, hulls, scale)
+                self.tracked_model = model
+                pts, nrm, lab, blend = self.model_points(model)
+                joints = model.joints.to(self.device, self.dtype)
+                if delta is not None:
+                    joints = joints + delta
+            elif res is not None and not fixed:
                 # re-estimate the joints from the soft segments' relative motion, then track again
                 joints = functional_joints(res.soft_poses, joints, res.valid, opts.refine.joint_prior)
             o = opts
@@ -714,7 +748,7 @@ class Pipeline:
                 # the contour rays in the real pass (in the refinement passes they changed little
                 # and cost as much)
                 kw["rays"] = hulls.rays
-            if res is not None and opts.refine.warm_start:
+            if res is not None and (opts.refine.warm_start or (fit and p == 1 and passes > 2)):
                 # every frame starts from the previous pass's pose: no alignment, no coarse stage
                 kw.update(start_poses=res.soft_poses, warm_start=True)
             elif res is not None and start is not None and opts.first_frame.init != "landmarks":
@@ -728,6 +762,112 @@ class Pipeline:
         self.tracked_joints = joints
         self._tic("track", t0)
         return res._replace(warnings=warns + list(res.warnings), start=start)
+
+    def subject_record(self, model, selection: dict[str, Any], capture_dir):
+        """The run's :class:`~torchmocap.body.subject.Subject`: the shape (fitted, or the selected
+        model projected into the shape space), its scale and the joints the last pass tracked with."""
+        from .body.subject import Subject, load_subject
+
+        space = self.shape_space
+        fit = selection.get("fit")
+        if self.config.body.subject is not None:
+            s = load_subject(self.config.body.subject)
+            beta, scale = torch.as_tensor(s.coefficients), s.scale
+        elif fit is not None:
+            beta, scale = torch.tensor(fit["coefficients"], dtype=torch.float64), float(fit["scale"])
+        else:
+            scale = float(selection.get("scale", 1.0))
+            beta = space.project(model.vertices.double().cpu() / scale, model.joints.double().cpu() / scale)
+        m = space.measures(beta, scale)
+        return Subject(coefficients=beta.numpy(), scale=scale, joints=self.tracked_joints.detach().cpu().double().numpy(),
+                       sex=str(model.sex), stature=m["stature"], volume=m["volume"], hip_width=m["hip_width"],
+                       source=str(capture_dir), shape_space=space.source)
+
+    @property
+    def shape_space(self):
+        if getattr(self, "_shape_space", None) is None:
+            from .body.shape_space import load_shape_space
+
+            self._shape_space = load_shape_space(repository=self.repository)
+        return self._shape_space
+
+    def fit_shape(self, model, res, hulls: HullSequence, scale: float = 1.0):
+        """Fit the subject's shape to ``body.shape.frames`` frames of a tracking pass (``res``) of
+        ``model`` (a repository model scaled by ``scale``),
+        alternating :func:`~torchmocap.body.shape_fit.shape_step` with re-solving those frames'
+        poses for the new body (the first pass's options, warm-started); returns the fitted
+        :class:`~torchmocap.body.ArticulatedModel` and its record for report.json (``model.fit``)."""
+        from dataclasses import asdict
+
+        from .body.shape_fit import FitData, shape_step
+        from .track import Tracker
+
+        t0 = time.perf_counter()
+        b = self.config.body
+        sh = b.shape
+        space = self.shape_space
+        k = min(sh.components, space.num_components)
+        valid = (res.valid & hulls.valid).cpu().numpy()
+        ids = np.nonzero(valid)[0]
+        if len(ids) == 0:
+            return model, None
+        frames = ids[np.unique(np.linspace(0, len(ids) - 1, min(sh.frames, len(ids))).round().astype(int))]
+        # the selected repository model is a point of the space: the fit starts there (and at
+        # the scale it was given)
+        beta = space.project(model.vertices.double().cpu() / scale, model.joints.double().cpu() / scale, k)
+        alpha = scale - 1.0
+        prior = space.prior(b.sex, k)
+        f_t = torch.as_tensor(frames, device=self.device)
+        H, L = hulls.points[f_t], hulls.lengths[f_t]
+        N = hulls.normals[f_t]
+        data = []
+        for t in frames:
+            n = int(hulls.lengths[t])
+            d = FitData(hulls.points[t, :n].double().cpu(), hulls.normals[t, :n].double().cpu())
+            if hulls.rays is not None:
+                r = hulls.rays.frame(int(t))
+                ok = r.valid[0]
+                d.ray_origins, d.ray_dirs, d.ray_outward = (x[0][ok].double().cpu() for x in (r.origins, r.dirs, r.outward))
+                d.ray_camera = r.camera[0][ok].cpu()
+            data.append(d)
+        rays = None
+        if hulls.rays is not None:
+            from .contours import ContourRays
+
+            rays = ContourRays(*(x[f_t] for x in hulls.rays))
+        poses = res.soft_poses[f_t].double().cpu()
+        opts = self.config.track
+        js = opts.refine.joint_scale if sh.pose_joint_scale is None else sh.pose_joint_scale
+        o = replace(opts, terms=replace(opts.terms, w_joint=opts.terms.w_joint * js))
+        jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
+        for j, w in opts.terms.joint_weights.items():
+            jw[names.JOINT_INDEX[j]] = float(w)
+        history = []
+        start = dict(beta=beta.tolist(), scale=1 + alpha, **space.measures(beta, 1 + alpha))
+        for rnd in range(max(sh.rounds, 1)):
+            for _ in range(sh.steps):
+                beta, alpha, info = shape_step(space, beta, alpha, poses, data, sh, prior,
+                                               stature=b.stature, mass=b.mass)
+                history.append(info.cost)
+            if rnd == max(sh.rounds, 1) - 1:
+                break
+            fitted = space.model(beta, 1 + alpha, dtype=self.dtype, device=self.device)
+            pts, nrm, lab, blend = self.model_points(fitted)
+            tracker = Tracker(pts, lab, fitted.joints.to(self.device, self.dtype), normals=nrm, joint_weights=jw,
+                              options=o, hinges=self.hinges(fitted), limits=self.limits(fitted), blend=blend)
+            r2 = tracker.track(H, L, N, start_poses=poses.to(self.device, self.dtype), warm_start=True, rays=rays)
+            ok = r2.valid.cpu()
+            poses = torch.where(ok[:, None, None, None], r2.soft_poses.double().cpu(), poses)
+        sex = b.sex or model.sex
+        fitted = space.model(beta, 1 + alpha, sex=sex, name=f"fitted ({model.name})", dtype=self.dtype,
+                             device=self.device)
+        m = space.measures(beta, 1 + alpha)
+        record = dict(method="shape", components=k, frames=[int(hulls.frames[t]) for t in frames],
+                      coefficients=[float(x) for x in beta], scale=1 + alpha, start=start,
+                      prior_sex=b.sex, known=dict(stature=b.stature, mass=b.mass),
+                      cost=history[-1] if history else {}, cost_first=history[0] if history else {},
+                      seconds=time.perf_counter() - t0, options=asdict(sh), **m)
+        return fitted, record
 
     def angles(self, model, poses: torch.Tensor) -> dict[str, np.ndarray]:
         """Lower-limb joint angles (degrees) of tracked poses (T, S, 4, 4)."""
@@ -882,7 +1022,10 @@ class Pipeline:
         model, selection = self.select_model(hulls)
         model = self.scale_model(model, hulls, selection)
         self._tic("select", t0)
-        res = self.track(model, hulls, capture.rig)
+        res = self.track(model, hulls, capture.rig, scale=float(selection.get("scale", 1.0)))
+        if self.shape_fit is not None:
+            model = self.tracked_model
+            selection.update(fit=self.shape_fit, selected_name=selection["name"], name=model.name)
         valid = (res.valid & hulls.valid).cpu().numpy()
         t0 = time.perf_counter()
         angles = self.angles(model, res.poses)
@@ -949,7 +1092,8 @@ class Pipeline:
         }
         result = RunResult(out_path, times, jc, res.poses.detach().cpu().double().numpy(), angles, valid, report,
                            model.name, res.soft_poses.detach().cpu().double().numpy(),
-                           self.tracked_joints.detach().cpu().double().numpy())
+                           self.tracked_joints.detach().cpu().double().numpy(),
+                           subject=self.subject_record(model, selection, capture_dir))
         if stage is not None:
             write_run_folder(stage, result, self.config, capture=capture, model=model, truth=truth,
                              pipeline=self)
@@ -996,4 +1140,38 @@ def cli_run(config: str | None, captures: Sequence[str], out: str, overrides: Se
         from .outputs import print_summary
 
         print_summary(res)
+    return 0
+
+
+def cli_subject(config: str | None, capture: str, out: str, run_out: str | None, overrides: Sequence[str],
+                overwrite: bool = False, device: str | None = None) -> int:
+    """``torchmocap subject``: track a calibration trial (with the shape fit and the joints refined
+    from its motion) and write its :class:`~torchmocap.body.subject.Subject` to ``out``."""
+    from .body.subject import save_subject
+
+    out_p = Path(out)
+    if out_p.suffix != ".npz":
+        raise TorchmocapError(f"--out {out}: the subject file must end in .npz")
+    if out_p.exists() and not overwrite:
+        raise TorchmocapError(f"{out}: exists; pass --overwrite to replace it")
+    if not Path(capture).is_dir():
+        raise TorchmocapError(f"capture folder not found: {capture} (check --capture)")
+    ov = list(overrides)
+    if device is not None:
+        ov.append(f"device={device}")
+    cfg = load_config(config, ov)
+    if cfg.body.subject is not None:
+        raise ConfigError("torchmocap subject fits the body: body.subject must not be set")
+    run_dir = Path(run_out) if run_out is not None else out_p.with_name(out_p.stem + "_run")
+    res = Pipeline(cfg).run(capture, run_dir, overwrite=overwrite)
+    s = res.subject
+    save_subject(out_p, s)
+    fit = res.report["model"].get("fit")
+    how = "fitted shape" if fit else "selected model (body.fit=none)"
+    print(f"subject        : {out_p} ({how}, {len(s.coefficients)} coefficients, scale {s.scale:.3f})")
+    print(f"  stature      : {s.stature:.3f} m, volume {1000 * s.volume:.1f} l, hip width {1000 * s.hip_width:.0f} mm,"
+          f" sex {s.sex}")
+    print(f"  joints       : refined from the trial's motion ({cfg.track.refine.passes} refinement pass(es))")
+    print(f"  run folder   : {run_dir}")
+    print(f"  use it with  : torchmocap run --capture TRIAL --out RUN --subject {out_p}")
     return 0
