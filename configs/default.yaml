@@ -69,11 +69,13 @@ body:
     hull_points: 3000
     stature_sd: 0.005
     mass_sd: 0.03
+    shift_sd: 0.02
     frames: 6
     rounds: 3
     steps: 2
     pose_joint_scale: 1.0
     chain: repass
+  subject: null
   stature: null
   mass: null
   hull_volume_factor: 1.15

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchmocap.body.shape_fit import BODY_DENSITY, FitData, ShapeFitConfig, shape_step
+from torchmocap.body.shape_fit import BODY_DENSITY, FitData, ShapeFitConfig, shape_steps
 from torchmocap.body.shape_space import load_shape_space
 from torchmocap.cameras import ring_rig
 from torchmocap.contours import contour_rays
@@ -44,33 +44,39 @@ def scene(space):
 
 def _fit(space, scene, steps=8, **kw):
     beta_true, _, poses, data = scene
-    terms = ShapeFitConfig(components=K, w_hull=0.0, w_hull_back=0.0, **kw.pop("terms", {}))
+    terms = ShapeFitConfig(components=K, w_hull=0.0, w_hull_back=0.0, **{"shift_sd": 0.0, **kw.pop("terms", {})})
     beta, alpha = torch.zeros(K, dtype=torch.float64), 0.0  # the population mean
-    for _ in range(steps):
-        beta, alpha, info = shape_step(space, beta, alpha, poses, data, terms, space.prior(None, K), **kw)
-    return beta, alpha, info
+    beta, alpha, _, infos = shape_steps(space, beta, alpha, poses, data, terms, space.prior(None, K), steps, **kw)
+    return beta, alpha, infos[-1]
 
 
-def test_recovered_from_silhouettes(space, scene):
+@pytest.mark.parametrize("shift_sd", [0.0, 0.02])
+def test_recovered_from_silhouettes(space, scene, shift_sd):
+    """With the true poses held (shift_sd 0) and with the segments free to shift as in the
+    pipeline (the default 2 cm; the extra freedom costs a little here, where the poses are exact)."""
     beta_true, body, _, _ = scene
     start = space.measures(torch.zeros(K, dtype=torch.float64))
     truth = space.measures(beta_true)
-    beta, alpha, info = _fit(space, scene)
+    beta, alpha, info = _fit(space, scene, terms={"shift_sd": shift_sd})
     got = space.measures(beta, 1 + alpha)
     # the start is far from the truth, the fit is close
     assert abs(start["stature"] - truth["stature"]) > 0.02
     assert got["stature"] == pytest.approx(truth["stature"], abs=0.01)
     assert got["volume"] == pytest.approx(truth["volume"], rel=0.03)
-    assert got["hip_width"] == pytest.approx(truth["hip_width"], abs=0.01)
+    # the hip joints sit deep inside: with the segments free to shift, the rays leave them 11 mm
+    # wider (measured; 8 mm with the poses held)
+    assert got["hip_width"] == pytest.approx(truth["hip_width"], abs=0.01 if shift_sd == 0 else 0.015)
     joints = space.joints(beta, 1 + alpha)
     err0 = (space.joints(torch.zeros(K, dtype=torch.float64)) - body.joints).norm(dim=-1)
     err = (joints - body.joints).norm(dim=-1)
-    assert float(err.mean()) < 0.006 and float(err.mean()) < 0.25 * float(err0.mean())
+    tol = 0.006 if shift_sd == 0 else 0.008  # measured 2.9 / 4.6 mm joints, 3.7 / 5.1 mm vertices
+    assert float(err.mean()) < tol and float(err.mean()) < 0.25 * float(err0.mean())
     verts = space.vertices(beta, 1 + alpha)
-    assert float((verts - body.vertices).norm(dim=-1).mean()) < 0.006
-    # the leading coefficients (the body's main modes) come back; the later ones trade off
-    # against each other (bodies that differ by less than the rays resolve)
-    assert float((beta[:4] - beta_true[:4]).abs().max()) < 0.3
+    assert float((verts - body.vertices).norm(dim=-1).mean()) < tol
+    if shift_sd == 0:
+        # the leading coefficients (the body's main modes) come back; the later ones trade off
+        # against each other (bodies that differ by less than the rays resolve)
+        assert float((beta[:4] - beta_true[:4]).abs().max()) < 0.3
     assert info.counts["ray"] > 1000 and "hull" not in info.counts
 
 

@@ -799,7 +799,7 @@ class Pipeline:
         :class:`~torchmocap.body.ArticulatedModel` and its record for report.json (``model.fit``)."""
         from dataclasses import asdict
 
-        from .body.shape_fit import FitData, shape_step
+        from .body.shape_fit import FitData, shape_steps
         from .track import Tracker
 
         t0 = time.perf_counter()
@@ -845,10 +845,9 @@ class Pipeline:
         history = []
         start = dict(beta=beta.tolist(), scale=1 + alpha, **space.measures(beta, 1 + alpha))
         for rnd in range(max(sh.rounds, 1)):
-            for _ in range(sh.steps):
-                beta, alpha, info = shape_step(space, beta, alpha, poses, data, sh, prior,
-                                               stature=b.stature, mass=b.mass)
-                history.append(info.cost)
+            beta, alpha, poses, infos = shape_steps(space, beta, alpha, poses, data, sh, prior, sh.steps,
+                                                    stature=b.stature, mass=b.mass)
+            history += [i.cost for i in infos]
             if rnd == max(sh.rounds, 1) - 1:
                 break
             fitted = space.model(beta, 1 + alpha, dtype=self.dtype, device=self.device)

@@ -58,6 +58,9 @@ class ShapeTerms:
     hull_points: int = 3000
     stature_sd: float = 0.005
     mass_sd: float = 0.03
+    shift_sd: float = 0.02
+    """metres: each frame's segments may also shift in the step (a prior of this SD, at ``w_prior``),
+    so the body can grow or shrink about where the data put it; 0: the poses stay fixed."""
 
 
 @dataclass
@@ -101,6 +104,9 @@ class StepInfo:
     counts: dict = field(default_factory=dict)
     mean_mm: dict = field(default_factory=dict)
     """Each term's mean residual (mm): a data term biased one way shows here."""
+    shifts: Optional[torch.Tensor] = None
+    """(F, S, 3) the step's segment shifts (metres) with ``shift_sd`` > 0: add them to the poses'
+    translations before the next step."""
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -184,6 +190,12 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
     normals = vertex_normals(posed, space.faces)
     rows: dict[str, list] = {"ray": [], "hull": [], "hull_back": [], "joint": []}
     res: dict[str, list] = {key: [] for key in rows}
+    trows: dict[str, list] = {key: [] for key in rows}  # (frame, (n, S*3)) d residual / d segment shifts
+    S = P.shape[1]
+    W = space.skin_weights
+
+    def tjac(vi, direction):  # (n, S*3): a segment shift moves a vertex by its skin weight
+        return (W[vi][:, :, None] * direction[:, None, :]).reshape(len(vi), S * 3)
 
     def jac(f, vi):  # (n, 3, k+1) d posed / d (β, α) of vertices vi in frame f
         Af = A[f, vi]  # (n, 3, 3)
@@ -204,6 +216,7 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
             n = nq[j[ok]]
             res["hull"].append((n * (posed[f, vi] - q[j[ok]])).sum(-1))
             rows["hull"].append(torch.einsum("ni,nik->nk", n, jac(f, vi)))
+            trows["hull"].append((f, tjac(vi, n)))
             dist, i = _nearest(q.numpy(), pv.numpy())
             i = torch.from_numpy(i)
             ok = torch.from_numpy(dist < terms.max_distance) & ((nv[i] * nq).sum(-1) > 0.3)
@@ -211,6 +224,7 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
             n = normals[f, vi]
             res["hull_back"].append((n * (posed[f, vi] - q[ok])).sum(-1))
             rows["hull_back"].append(torch.einsum("ni,nik->nk", n, jac(f, vi)))
+            trows["hull_back"].append((f, tjac(vi, n)))
         if d.ray_origins is not None and len(d.ray_origins):
             o, dr, u = (t.to(torch.float64) for t in (d.ray_origins, d.ray_dirs, d.ray_outward))
             cams = d.ray_camera if d.ray_camera is not None else torch.zeros(len(o), dtype=torch.long)
@@ -222,6 +236,7 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
                 uu = u[sel[ri]]
                 res["ray"].append((uu * (posed[f, vi] - o[sel[ri]])).sum(-1))
                 rows["ray"].append(torch.einsum("ni,nik->nk", uu, jac(f, vi)))
+                trows["ray"].append((f, tjac(vi, uu)))
         # the chain: the joint as its proximal and distal segments place it
         pr = torch.tensor(names.JOINT_PAIRS)
         Jrest = space.joints(beta)  # unscaled
@@ -233,24 +248,41 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
         ja = (dR @ Jrest[..., None])
         res["joint"].append(r.reshape(-1))
         rows["joint"].append(torch.cat([jb, ja], -1).reshape(-1, k + 1))
+        jt = torch.zeros(len(pr), 3, S, 3, dtype=torch.float64)
+        ax = torch.arange(3)
+        for jj in range(len(pr)):
+            jt[jj, ax, int(pr[jj, 0]), ax] += 1.0
+            jt[jj, ax, int(pr[jj, 1]), ax] -= 1.0
+        trows["joint"].append((f, jt.reshape(-1, S * 3)))
     sigma2 = 0.01 ** 2
-    H = torch.zeros(k + 1, k + 1, dtype=torch.float64)
-    g = torch.zeros(k + 1, dtype=torch.float64)
+    free = terms.shift_sd > 0  # each frame's segments may shift too (nuisance parameters)
+    K1 = k + 1
+    D = K1 + (F * S * 3 if free else 0)
+    H = torch.zeros(D, D, dtype=torch.float64)
+    g = torch.zeros(D, dtype=torch.float64)
     info = StepInfo()
     weights = {"ray": terms.w_ray, "hull": terms.w_hull, "hull_back": terms.w_hull_back, "joint": terms.w_joint}
     for key, w in weights.items():
         if not res[key] or w <= 0:
             continue
-        r = torch.cat(res[key])
-        Jm = torch.cat(rows[key])
-        if len(r) == 0:
+        r_all = torch.cat(res[key])
+        if len(r_all) == 0:
             continue
-        c = w / (len(r) * sigma2)
-        H += c * Jm.T @ Jm
-        g += c * Jm.T @ r
-        info.cost[key] = float(w * (r ** 2).mean() / sigma2)
-        info.counts[key] = int(len(r))
-        info.mean_mm[key] = float(1000 * r.mean())
+        c = w / (len(r_all) * sigma2)
+        for r, Jm, (f, Jt) in zip(res[key], rows[key], trows[key]):
+            H[:K1, :K1] += c * Jm.T @ Jm
+            g[:K1] += c * Jm.T @ r
+            if free:
+                o = slice(K1 + f * S * 3, K1 + (f + 1) * S * 3)
+                H[:K1, o] += c * Jm.T @ Jt
+                H[o, :K1] += c * Jt.T @ Jm
+                H[o, o] += c * Jt.T @ Jt
+                g[o] += c * Jt.T @ r
+        info.cost[key] = float(w * (r_all ** 2).mean() / sigma2)
+        info.counts[key] = int(len(r_all))
+        info.mean_mm[key] = float(1000 * r_all.mean())
+    if free:
+        H[K1:, K1:] += terms.w_prior / terms.shift_sd ** 2 * torch.eye(D - K1, dtype=torch.float64)
     # priors
     mu, sd = prior
     z = (beta - mu[:k]) / sd[:k]
@@ -264,8 +296,8 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
         h = s * (rest[top, 2] - rest[bot, 2])
         jrow = torch.cat([s * (Bv[:, top, 2] - Bv[:, bot, 2]), (rest[top, 2] - rest[bot, 2])[None]])
         r = h - stature
-        H += torch.outer(jrow, jrow) / terms.stature_sd ** 2
-        g += jrow * r / terms.stature_sd ** 2
+        H[:K1, :K1] += torch.outer(jrow, jrow) / terms.stature_sd ** 2
+        g[:K1] += jrow * r / terms.stature_sd ** 2
         info.cost["stature"] = float((r / terms.stature_sd) ** 2)
     if mass is not None:
         th = torch.cat([beta, torch.tensor([alpha], dtype=torch.float64)]).requires_grad_(True)
@@ -274,8 +306,29 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
         target = mass / BODY_DENSITY
         rs = float(vol.detach() - target) / (terms.mass_sd * target)
         jrow = grad / (terms.mass_sd * target)
-        H += torch.outer(jrow, jrow)
-        g += jrow * rs
+        H[:K1, :K1] += torch.outer(jrow, jrow)
+        g[:K1] += jrow * rs
         info.cost["mass"] = rs ** 2
     step = -torch.linalg.solve(H, g)
+    if free:
+        info.shifts = step[K1:].reshape(F, S, 3)
     return beta + step[:k], float(alpha + step[k]), info
+
+
+def shape_steps(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, data: Sequence[FitData],
+                terms: ShapeTerms, prior: tuple[torch.Tensor, torch.Tensor], steps: int,
+                stature: Optional[float] = None, mass: Optional[float] = None
+                ) -> tuple[torch.Tensor, float, torch.Tensor, list[StepInfo]]:
+    """``steps`` :func:`shape_step` calls, the segments' shifts of each added to the poses' translations.
+
+    Returns:
+        β, α, the shifted poses (F, S, 4, 4) and each step's :class:`StepInfo`.
+    """
+    infos = []
+    poses = poses.to(torch.float64).clone()
+    for _ in range(steps):
+        beta, alpha, info = shape_step(space, beta, alpha, poses, data, terms, prior, stature=stature, mass=mass)
+        if info.shifts is not None:
+            poses[..., :3, 3] += info.shifts
+        infos.append(info)
+    return beta, alpha, poses, infos
