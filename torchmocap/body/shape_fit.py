@@ -5,22 +5,25 @@ shape coefficients ``β`` (first ``k`` components of :class:`~torchmocap.body.sh
 and the scale ``α`` (the body is ``(1 + α)(μ + Bβ)``) is built from, per frame:
 
 - **contour rays** (the silhouettes of every camera; :class:`~torchmocap.contours.ContourRays`):
-  each ray is paired with the nearest posed model vertex that grazes it (normal within
-  ``ray_max_cos`` of perpendicular to the ray, facing the ray's background side); the residual is
-  the vertex's signed distance from the ray along the ray's outward direction. A visual hull holds
+  each ray is paired with the most outward of the posed vertices that graze it near it (normal
+  within ``ray_max_cos`` of perpendicular to the line of sight, facing the ray's background side,
+  within ``ray_window`` of the ray along the contour; :func:`_ray_pairs`); the residual is the
+  vertex's signed distance from the ray along the ray's outward direction. A visual hull holds
   phantom volume, most of all with 4 cameras; a contour ray does not: it is the one term that
   knows how thick the body really is;
 - **the hull surface**, model to hull: every used vertex to its nearest hull point, point-to-plane
-  (hull normal), and hull to model (nearest vertex, its normal), both gated at ``max_distance``
-  and by normal agreement;
+  (hull normal, weight ``w_hull``), and hull to model (nearest vertex, its normal, ``w_hull_back``),
+  both gated at ``max_distance`` and by normal agreement;
 - **the chain**: each joint predicted by its two segments' poses must agree (the rest joint moves
   with the shape, so this term is what lengthens a segment that the poses stretch);
 - a Gaussian **prior** on ``β`` (the space's bodies of the subject's sex when known) and on ``α``;
 - what the lab knows: a **stature** (the mesh's height, linearised at the current top and bottom
   vertices) and a **body mass** (volume = mass / :data:`BODY_DENSITY`, linearised).
 
-Every term is linear in (β, α) for fixed correspondences: each step is one batched least-squares
-solve (normal equations in float64). The caller alternates these steps with re-solving the frames'
+With ``shift_sd`` > 0 each frame's segments may also shift (nuisance parameters solved with the
+shape), so the body can grow about where the data put it. Every term is linear in (β, α) and the
+shifts for fixed correspondences: each step is one least-squares solve (normal equations in
+float64). The caller alternates these steps with re-solving the frames'
 poses for the new body (:meth:`torchmocap.pipeline.Pipeline.fit_shape`).
 """
 from __future__ import annotations
@@ -33,6 +36,7 @@ import torch
 
 from torchmocap import names
 from torchmocap.body.model import mesh_volume
+from torchmocap.render import vertex_normals
 
 BODY_DENSITY = 1010.0
 """kg/m³ of the whole living body, lungs included (about 1.01-1.06 by body fat; the low end, as
@@ -109,16 +113,6 @@ class StepInfo:
     translations before the next step."""
 
 
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(..., V, 3) area-weighted unit vertex normals."""
-    v0, v1, v2 = (vertices[..., faces[:, i], :] for i in range(3))
-    fn = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
-    n = torch.zeros_like(vertices)
-    for i in range(3):
-        n.index_add_(-2, faces[:, i], fn)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
 def _blend(poses: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(F, V, 3, 3) blended rotations and (F, V, 3) translations of linear blend skinning."""
     b = torch.einsum("vs,fsij->fvij", weights, poses[..., :3, :])
@@ -136,9 +130,10 @@ def _ray_pairs(posed: torch.Tensor, normals: torch.Tensor, origin: torch.Tensor,
                outward: torch.Tensor, terms: ShapeTerms, k: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
     """Pair one camera's contour rays (origin (3,), dirs and outward (R, 3)) with posed vertices
     (V, 3) that graze them: among the vertices whose normal is within ``ray_max_cos`` of
-    perpendicular to their line of sight, the one nearest each ray in angle (a k-d tree over the
-    unit directions from the camera), facing the ray's background side and within
-    ``max_distance`` of the ray. Returns (vertex indices, ray indices)."""
+    perpendicular to their line of sight, the ``k`` nearest each ray in angle (a k-d tree over the
+    unit directions from the camera); of those facing the ray's background side, within
+    ``max_distance`` of the ray and within ``ray_window`` of it along the contour, the most outward
+    one. Returns (vertex indices, ray indices)."""
     from scipy.spatial import cKDTree
 
     rel = posed - origin
@@ -168,10 +163,11 @@ def _ray_pairs(posed: torch.Tensor, normals: torch.Tensor, origin: torch.Tensor,
 def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, data: Sequence[FitData],
                terms: ShapeTerms, prior: tuple[torch.Tensor, torch.Tensor], stature: Optional[float] = None,
                mass: Optional[float] = None) -> tuple[torch.Tensor, float, StepInfo]:
-    """One Gauss-Newton step in (β, α) with the poses (F, S, 4, 4) of the frames ``data`` fixed.
+    """One Gauss-Newton step in (β, α) (and, with ``shift_sd`` > 0, the segments' shifts) at the
+    poses (F, S, 4, 4) of the frames ``data``.
 
     Returns:
-        the new β (k,), the new α and the step's costs per term (before the step).
+        the new β (k,), the new α and the step's costs per term (before the step) and shifts.
     """
     k = beta.shape[0]
     P = poses.to(torch.float64)
@@ -190,12 +186,24 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
     normals = vertex_normals(posed, space.faces)
     rows: dict[str, list] = {"ray": [], "hull": [], "hull_back": [], "joint": []}
     res: dict[str, list] = {key: [] for key in rows}
-    trows: dict[str, list] = {key: [] for key in rows}  # (frame, (n, S*3)) d residual / d segment shifts
+    trows: dict[str, list] = {key: [] for key in rows}  # (frame, (n, S*3) or None) d residual / d shifts
     S = P.shape[1]
     W = space.skin_weights
+    free = terms.shift_sd > 0  # each frame's segments may shift too (nuisance parameters)
 
     def tjac(vi, direction):  # (n, S*3): a segment shift moves a vertex by its skin weight
-        return (W[vi][:, :, None] * direction[:, None, :]).reshape(len(vi), S * 3)
+        return (W[vi][:, :, None] * direction[:, None, :]).reshape(len(vi), S * 3) if free else None
+
+    pr = torch.tensor(names.JOINT_PAIRS)
+    Jrest = space.joints(beta)  # unscaled
+    jt = None  # d (proximal - distal prediction) / d shifts: +1 on the proximal, -1 on the distal
+    if free:
+        jt = torch.zeros(len(pr), 3, S, 3, dtype=torch.float64)
+        ax = torch.arange(3)
+        for jj in range(len(pr)):
+            jt[jj, ax, int(pr[jj, 0]), ax] += 1.0
+            jt[jj, ax, int(pr[jj, 1]), ax] -= 1.0
+        jt = jt.reshape(-1, S * 3)
 
     def jac(f, vi):  # (n, 3, k+1) d posed / d (β, α) of vertices vi in frame f
         Af = A[f, vi]  # (n, 3, 3)
@@ -238,8 +246,6 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
                 rows["ray"].append(torch.einsum("ni,nik->nk", uu, jac(f, vi)))
                 trows["ray"].append((f, tjac(vi, uu)))
         # the chain: the joint as its proximal and distal segments place it
-        pr = torch.tensor(names.JOINT_PAIRS)
-        Jrest = space.joints(beta)  # unscaled
         Rp, Rd = P[f, pr[:, 0], :3, :3], P[f, pr[:, 1], :3, :3]
         tp, td = P[f, pr[:, 0], :3, 3], P[f, pr[:, 1], :3, 3]
         dR = Rp - Rd
@@ -248,14 +254,8 @@ def shape_step(space, beta: torch.Tensor, alpha: float, poses: torch.Tensor, dat
         ja = (dR @ Jrest[..., None])
         res["joint"].append(r.reshape(-1))
         rows["joint"].append(torch.cat([jb, ja], -1).reshape(-1, k + 1))
-        jt = torch.zeros(len(pr), 3, S, 3, dtype=torch.float64)
-        ax = torch.arange(3)
-        for jj in range(len(pr)):
-            jt[jj, ax, int(pr[jj, 0]), ax] += 1.0
-            jt[jj, ax, int(pr[jj, 1]), ax] -= 1.0
-        trows["joint"].append((f, jt.reshape(-1, S * 3)))
+        trows["joint"].append((f, jt))
     sigma2 = 0.01 ** 2
-    free = terms.shift_sd > 0  # each frame's segments may shift too (nuisance parameters)
     K1 = k + 1
     D = K1 + (F * S * 3 if free else 0)
     H = torch.zeros(D, D, dtype=torch.float64)
