@@ -521,6 +521,7 @@ class Pipeline:
             sub = load_subject(b.subject)
             model = sub.model(self.shape_space, dtype=self.dtype, device=self.device, name=f"subject {Path(b.subject).name}")
             info.update(reason="body.subject set", subject=str(b.subject), subject_source=sub.source,
+                        subject_coefficients=sub.coefficients.tolist(), subject_scale=sub.scale,
                         name=model.name, stature=float(model.stature), volume=float(model.volume), sex=model.sex,
                         hip_width=sub.hip_width)
             return model, info
@@ -709,9 +710,7 @@ class Pipeline:
             start, _, _, warns = self.landmark_inputs(model, hulls, rig)
             extra = {"start_poses": start}
         pts, nrm, lab, blend = self.model_points(model)
-        jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
-        for j, w in opts.terms.joint_weights.items():
-            jw[names.JOINT_INDEX[j]] = float(w)
+        jw = self.joint_weights()
         joints = model.joints.to(self.device, self.dtype)
         res = start = None
         fixed = self.config.body.subject is not None  # the subject's body and joints, as they are
@@ -763,16 +762,23 @@ class Pipeline:
         self._tic("track", t0)
         return res._replace(warnings=warns + list(res.warnings), start=start)
 
+    def joint_weights(self) -> torch.Tensor:
+        """(J,) per-joint weights of the soft joints (``track.terms.joint_weights``, default 1)."""
+        jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
+        for j, w in self.config.track.terms.joint_weights.items():
+            jw[names.JOINT_INDEX[j]] = float(w)
+        return jw
+
     def subject_record(self, model, selection: dict[str, Any], capture_dir):
         """The run's :class:`~torchmocap.body.subject.Subject`: the shape (fitted, or the selected
         model projected into the shape space), its scale and the joints the last pass tracked with."""
-        from .body.subject import Subject, load_subject
+        from .body.subject import Subject
 
         space = self.shape_space
         fit = selection.get("fit")
-        if self.config.body.subject is not None:
-            s = load_subject(self.config.body.subject)
-            beta, scale = torch.as_tensor(s.coefficients), s.scale
+        if "subject_coefficients" in selection:  # body.subject: as select_model read it
+            beta = torch.tensor(selection["subject_coefficients"], dtype=torch.float64)
+            scale = float(selection["subject_scale"])
         elif fit is not None:
             beta, scale = torch.tensor(fit["coefficients"], dtype=torch.float64), float(fit["scale"])
         else:
@@ -839,9 +845,7 @@ class Pipeline:
         opts = self.config.track
         js = opts.refine.joint_scale if sh.pose_joint_scale is None else sh.pose_joint_scale
         o = replace(opts, terms=replace(opts.terms, w_joint=opts.terms.w_joint * js))
-        jw = torch.ones(names.NUM_JOINTS, dtype=self.dtype, device=self.device)
-        for j, w in opts.terms.joint_weights.items():
-            jw[names.JOINT_INDEX[j]] = float(w)
+        jw = self.joint_weights()
         history = []
         start = dict(beta=beta.tolist(), scale=1 + alpha, **space.measures(beta, 1 + alpha))
         for rnd in range(max(sh.rounds, 1)):
