@@ -80,8 +80,16 @@ def test_failed_run_keeps_a_folder_it_did_not_make_and_leaves_no_emptied_one(bla
 
 def test_a_writer_that_raises_midway_leaves_nothing_half_written(tmp_path, monkeypatch):
     """The run's files go to a staging folder and move into --out only once all are written."""
+    import json
+    from types import SimpleNamespace
+
+    from torchmocap.outputs import RUN_COMPLETE
+
     pipe = _pipeline()
     seen = {}
+    result = SimpleNamespace(valid=[True, True, False], report={
+        "capture": "capture", "silhouette_iou_mean": {"cam01": 0.8, "cam02": 0.9},
+        "frame_flags": [{"frame": 2, "check": "not_tracked"}, {"frame": 2, "check": "jump"}]})
 
     def fake_run(capture_dir, out_path, stage, truth):
         seen["stage"] = stage
@@ -91,7 +99,7 @@ def test_a_writer_that_raises_midway_leaves_nothing_half_written(tmp_path, monke
         (stage / "plots" / "a.png").write_text("new")
         if truth == "fail":
             raise TorchmocapError("a writer failed")
-        return "result"
+        return result
 
     monkeypatch.setattr(pipe, "_run", fake_run)
     out = tmp_path / "new"
@@ -104,12 +112,15 @@ def test_a_writer_that_raises_midway_leaves_nothing_half_written(tmp_path, monke
     with pytest.raises(TorchmocapError, match="a writer failed"):
         pipe.run("capture", mine, truth="fail")
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]  # nothing half-written beside it
-    # success: published into --out, the staging folder gone
-    assert pipe.run("capture", mine) == "result"
-    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt", "plots", "report.json"]
+    # success: published into --out, the staging folder gone, and the completion marker written
+    assert pipe.run("capture", mine) is result
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt", "plots", "report.json", RUN_COMPLETE]
     assert (mine / "report.json").read_text() == "new" and (mine / "plots" / "a.png").read_text() == "new"
     assert not seen["stage"].exists()
-    assert pipe.run("capture", out) == "result" and (out / "report.json").read_text() == "new"
+    done = json.loads((mine / RUN_COMPLETE).read_text())
+    assert (done["capture"], done["frames"], done["flagged_frames"]) == ("capture", 3, 1)
+    assert done["mean_iou"] == pytest.approx(0.85)
+    assert pipe.run("capture", out) is result and (out / "report.json").read_text() == "new"
 
 
 def test_masks_that_do_not_meet_point_at_the_calibration(blank_capture, tmp_path):

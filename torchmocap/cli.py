@@ -5,6 +5,11 @@ Every sub-command reports a user error the same way: exit code 2 and one line
 a bad option). User errors are a :class:`~torchmocap.errors.TorchmocapError` (bad input, a missing
 file the code checked for) and an ``OSError`` about a named file (an output folder that does not
 exist, a file that cannot be read or written). Anything else is a bug and keeps its traceback.
+
+``run`` over a batch of captures (several ``--capture``, ``--captures-from``, or under torchrun) is
+the one exception: a capture that fails is a row of ``OUT/summary.csv`` and the other captures go
+on; the command then exits with 1 (:data:`torchmocap.batch.BATCH_FAILED`) and names each failure on
+stderr. A user error that stops the batch before any work still exits with 2.
 """
 from __future__ import annotations
 
@@ -42,8 +47,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
     config, overrides = split_run_arguments(a.args)
     if a.subject is not None:
         overrides = [*overrides, f"body.subject={a.subject}"]
-    return cli_run(config=config, captures=a.capture, out=a.out, overrides=overrides,
-                   overwrite=a.overwrite, device=a.device)
+    return cli_run(config=config, captures=a.capture or [], out=a.out, overrides=overrides,
+                   overwrite=a.overwrite, device=a.device, captures_from=a.captures_from, resume=a.resume)
 
 
 def _cmd_subject(a: argparse.Namespace) -> int:
@@ -112,9 +117,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("args", nargs="*", default=[], metavar="[CONFIG.yaml] [key=value ...]",
                    help="an optional config YAML (default: built-in defaults) and dotted config "
                         "overrides key=value, before or after the options")
-    r.add_argument("--capture", required=True, action="append",
+    r.add_argument("--capture", action="append",
                    help="capture folder; repeat to process several captures with one loaded model")
-    r.add_argument("--out", required=True, help="run folder (one sub-folder per capture when several)")
+    r.add_argument("--captures-from", default=None, metavar="LIST.txt",
+                   help="a file listing capture folders, one a line (# comments; relative to the file)")
+    r.add_argument("--out", required=True,
+                   help="run folder; with several captures (or under torchrun) the folder of OUT/<capture name>/ "
+                        "run folders and OUT/summary.csv")
+    r.add_argument("--resume", action="store_true",
+                   help="skip captures whose run folder is complete, redo the others (a run killed half-way)")
     r.add_argument("--device", default=None, help="cpu or cuda (overrides the config's device)")
     r.add_argument("--overwrite", action="store_true",
                    help="replace an existing run folder (its old contents, evaluation/ and compare/ "

@@ -17,8 +17,10 @@ Layout (see ``docs/run_folder.md``)::
 """
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -28,7 +30,11 @@ from .config import save_config
 from .errors import TorchmocapError
 from .report import markdown_table, plot_joint_trajectories, plot_knee_angles, plot_series, write_json
 
-RUN_MARKERS = ("report.json", "joint_centers.csv", "segment_poses.npz", "config.yaml")
+#: Written last, once every other file of the run folder is in place (:func:`write_run_complete`):
+#: ``torchmocap run --resume`` skips a capture whose run folder has it and redoes one that does not.
+RUN_COMPLETE = "run_complete.json"
+
+RUN_MARKERS = ("report.json", "joint_centers.csv", "segment_poses.npz", "config.yaml", RUN_COMPLETE)
 
 #: Overlay colours, RGB (the overlay is drawn on the RGB frame): the subject's left side red, right
 #: side green, midline (pelvis, trunk, neck, head) orange; the posed model's silhouette is blended
@@ -64,6 +70,42 @@ def prepare_run_folder(out: str | Path, overwrite: bool) -> Path:
                 shutil.rmtree(entry)
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+def run_record(result, seconds: float) -> dict[str, Any]:
+    """What a finished run's :data:`RUN_COMPLETE` marker and ``summary.csv`` row say about it:
+    the capture, frames processed and flagged, the mean silhouette IoU over cameras, and seconds."""
+    rep = result.report
+    ious = [v for v in rep["silhouette_iou_mean"].values() if v is not None and v == v]
+    flagged = {int(f["frame"]) for f in rep.get("frame_flags", [])}
+    return {"capture": str(rep["capture"]), "frames": int(len(result.valid)), "flagged_frames": len(flagged),
+            "mean_iou": float(np.mean(ious)) if ious else None, "seconds": round(float(seconds), 3)}
+
+
+def write_run_complete(out: str | Path, record: dict[str, Any]) -> None:
+    """Write ``out``/:data:`RUN_COMPLETE` (atomically: a temporary file renamed into place)."""
+    import datetime
+    import os
+
+    from . import __version__
+
+    out = Path(out)
+    rec = {**record, "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+           "torchmocap": __version__}
+    tmp = out / (RUN_COMPLETE + ".tmp")
+    tmp.write_text(json.dumps(rec, indent=1) + "\n")
+    os.replace(tmp, out / RUN_COMPLETE)
+
+
+def read_run_complete(out: str | Path) -> dict[str, Any] | None:
+    """The :data:`RUN_COMPLETE` record of run folder ``out``; None when the run is not complete."""
+    p = Path(out) / RUN_COMPLETE
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _side_color(name: str) -> tuple[int, int, int]:

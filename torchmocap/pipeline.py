@@ -988,8 +988,9 @@ class Pipeline:
         """:meth:`_run` into a staging folder, published into ``out`` on success only."""
         import shutil
 
-        from .outputs import RUN_MARKERS, prepare_run_folder
+        from .outputs import RUN_MARKERS, prepare_run_folder, run_record, write_run_complete
 
+        t_start = time.perf_counter()
         created = next((p for p in reversed([out, *out.parents]) if not p.exists()), None)
         held_run = out.is_dir() and any((out / m).exists() for m in RUN_MARKERS)
         out_path = prepare_run_folder(out, overwrite)
@@ -999,6 +1000,7 @@ class Pipeline:
             stage.mkdir()
             result = self._run(capture_dir, out_path, stage, truth)
             _publish(stage, out_path)
+            write_run_complete(out_path, run_record(result, time.perf_counter() - t_start))  # last
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             if created is not None:
@@ -1125,25 +1127,50 @@ def _publish(stage: Path, out: Path) -> None:
 
 
 def cli_run(config: str | None, captures: Sequence[str], out: str, overrides: Sequence[str],
-            overwrite: bool = False, device: str | None = None) -> int:
-    """``torchmocap run``: one capture, or several sharing one loaded model and device."""
-    ov = list(overrides)
-    if device is not None:
-        ov.append(f"device={device}")
-    cfg = load_config(config, ov)
-    pipe = Pipeline(cfg)
-    outs = [Path(out)] if len(captures) == 1 else [Path(out) / Path(c).name for c in captures]
-    results = []
-    for cap in captures:
-        if not Path(cap).is_dir():
-            raise TorchmocapError(f"capture folder not found: {cap} (check --capture)")
-    for cap, o in zip(captures, outs):
-        res = pipe.run(cap, o, overwrite=overwrite)
-        results.append(res)
-        from .outputs import print_summary
+            overwrite: bool = False, device: str | None = None, captures_from: str | None = None,
+            resume: bool = False) -> int:
+    """``torchmocap run``: one capture into ``out``; or a batch (several captures, a
+    ``--captures-from`` list, or any capture under torchrun) into ``out/<name>/`` with
+    ``out/summary.csv``, each rank of torchrun taking its share (:mod:`torchmocap.batch`).
 
+    Returns:
+        0; :data:`~torchmocap.batch.BATCH_FAILED` when a capture of a batch failed.
+    """
+    from . import batch
+    from .outputs import print_summary, read_run_complete
+
+    caps = [Path(c) for c in captures]
+    for cap in caps:
+        if not cap.is_dir():
+            raise TorchmocapError(f"capture folder not found: {cap} (check --capture)")
+    if captures_from is not None:
+        caps += batch.read_capture_list(captures_from)
+    if not caps:
+        raise ConfigError("no capture: give --capture FOLDER (repeatable) or --captures-from LIST.txt")
+    env = batch.DistEnv.from_env()
+    ov = list(overrides)
+    cfg = load_config(config, ov)
+    dev = device if device is not None else cfg.device
+    dev = batch.device_for_rank(dev, env)
+    if dev != cfg.device:
+        cfg = load_config(config, [*ov, f"device={dev}"])
+    if len(caps) == 1 and captures_from is None and not env.distributed:
+        if resume and overwrite:
+            raise ConfigError("--overwrite and --resume exclude each other: --resume keeps a complete run folder")
+        if resume and read_run_complete(out) is not None:
+            print(f"torchmocap run: {out} is complete; skipped (--resume)")
+            return 0
+        res = Pipeline(cfg).run(caps[0], out, overwrite=overwrite or resume)
         print_summary(res)
-    return 0
+        return 0
+    pipe = Pipeline(cfg, progress=not env.distributed)
+    rows = batch.run_many(pipe, caps, out, overwrite=overwrite, resume=resume, env=env)
+    failed = [r for r in rows if r["status"] == "failed"]
+    if env.rank == 0:
+        print(batch.summary_line(rows, out))
+        for r in failed:
+            print(f"torchmocap run: error: {r['capture']}: {r['error']}", file=sys.stderr)
+    return batch.BATCH_FAILED if failed else 0
 
 
 def cli_subject(config: str | None, capture: str, out: str, run_out: str | None, overrides: Sequence[str],
