@@ -201,7 +201,22 @@ def case_calib_convert(request, tmp_path, variant):
 
 
 def case_angles(request, tmp_path, variant):
-    """tests/test_kinematics.py checks these angles frame by frame; here: the command writes them."""
+    """tests/test_kinematics.py checks these angles frame by frame; here: the command writes them.
+    Variant ``run``: a run folder's own ``segments.c3d`` gives the run's ``angles.csv`` back (to
+    0.01 deg: the frames are stored as float32 millimetre points)."""
+    if variant == "run":
+        from torchmocap.io.csv import read_angles_csv
+
+        run, _ = request.getfixturevalue("run_folder")
+        out = tmp_path / "angles.csv"
+        _ok(run_torchmocap("angles", run / "segments.c3d", "--out", out))
+        mine, t0, j0 = read_angles_csv(run / "angles.csv")
+        back, t1, j1 = read_angles_csv(out)
+        assert j1 == j0 and back.shape == mine.shape == (T, 6, 3)
+        np.testing.assert_allclose(t1, t0, rtol=0, atol=1e-6)  # frame / rate against the run's times
+        assert np.isfinite(mine).all()
+        np.testing.assert_allclose(back, mine, rtol=0, atol=0.01)
+        return
     if not C3D.is_file():
         pytest.skip(f"{C3D} is absent")
     from torchmocap.io.c3d import PIG_ANGLE_LABELS, read_c3d
@@ -310,7 +325,7 @@ CASES = {
     "calib convert": case_calib_convert, "angles": case_angles, "compare": case_compare, "demo": case_demo,
     "subject": case_subject,
 }
-VARIANTS = {"calib show": ["synth", "qca"], "calib convert": ["synth", "qca"]}
+VARIANTS = {"calib show": ["synth", "qca"], "calib convert": ["synth", "qca"], "angles": ["pycgm", "run"]}
 PARAMS = [pytest.param(c, v, id=f"{c}-{v}" if v else c) for c in CASES for v in VARIANTS.get(c, [None])]
 
 

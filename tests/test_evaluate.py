@@ -245,7 +245,7 @@ def test_run_folder_report_draws_the_truth_angles_of_the_run_frames(tmp_path, mo
     cfg = RunConfig()
     cfg.output.overlays = False
     seen = {}
-    monkeypatch.setattr(outputs, "write_report_md", lambda out, res, truth_angles=None: seen.update(t=truth_angles))
+    monkeypatch.setattr(outputs, "write_report_md", lambda out, res, truth_angles=None, **kw: seen.update(t=truth_angles))
     out = tmp_path / "out"
     out.mkdir()
     outputs.write_run_folder(out, result, cfg, truth=truth_csv)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from typing import Mapping, Sequence
 
+import numpy as np
 import torch
 
 from .errors import ShapeError, TorchmocapError, check_shape
@@ -44,6 +45,11 @@ __all__ = [
     "shoulder_angles_isb",
     "all_joint_angles",
     "angles_from_poses",
+    "gait_events",
+    "time_normalise",
+    "gait_cycles",
+    "gait_summary",
+    "gait_points",
 ]
 
 LOWER_LIMB_JOINTS: tuple[str, ...] = (
@@ -376,3 +382,170 @@ def angles_from_poses(
     frames = {name: world[:, SEGMENT_INDEX[name]] for name in SEGMENTS}
     ang = all_joint_angles(frames, joints)
     return torch.stack([ang[j] for j in joints], dim=1)
+
+
+# --------------------------------------------------------------------------------------------
+# gait events, cycles and spatio-temporal parameters
+# --------------------------------------------------------------------------------------------
+
+def _fill_gaps(x: np.ndarray) -> np.ndarray:
+    """Linear interpolation over NaN samples of a (T,) series (edges held)."""
+    x = np.asarray(x, dtype=np.float64).copy()
+    ok = np.isfinite(x)
+    if ok.sum() >= 2 and not ok.all():
+        idx = np.arange(len(x))
+        x[~ok] = np.interp(idx[~ok], idx[ok], x[ok])
+    return x
+
+
+def gait_events(heel: np.ndarray, toe: np.ndarray, pelvis: np.ndarray, forward: np.ndarray, times: np.ndarray,
+                min_interval: float = 0.6, min_prominence: float = 0.05) -> dict[str, np.ndarray]:
+    """Foot strikes and foot offs of one foot by the coordinate method of Zeni et al. (2008).
+
+    A foot strikes when its heel is furthest in front of the pelvis along the direction of
+    progression, and comes off when its toe is furthest behind it (Zeni, Richards and Higginson,
+    "Two simple methods for determining gait events during treadmill and overground walking
+    using kinematic data", Gait & Posture 27 (2008) 710-714).
+
+    Args:
+        heel, toe, pelvis: (T, 3) positions, metres (NaN = untracked; an event is never placed on
+            an untracked frame).
+        forward: (T, 3) the direction of progression per frame (e.g. the pelvis's anterior axis);
+            only its horizontal part is used.
+        times: (T,) seconds.
+        min_interval: seconds between two events of one kind (about half a stride at most).
+        min_prominence: metres an extremum must stand out (rejects standing still and noise).
+
+    Returns:
+        ``strike`` and ``off``: frame indices (ascending) of the events.
+    """
+    heel, toe, pelvis, forward = (np.asarray(a, dtype=np.float64) for a in (heel, toe, pelvis, forward))
+    times = np.asarray(times, dtype=np.float64)
+    from scipy.signal import find_peaks
+
+    f = forward.copy()
+    f[:, 2] = 0.0
+    f /= np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    ok = np.isfinite(heel).all(1) & np.isfinite(toe).all(1) & np.isfinite(pelvis).all(1) & np.isfinite(f).all(1)
+    dt = float(np.median(np.diff(times))) if len(times) > 1 else 1.0
+    dist = max(1, int(round(min_interval / dt)))
+    out = {}
+    for kind, point, sign in (("strike", heel, 1.0), ("off", toe, -1.0)):
+        d = sign * _fill_gaps(((point - pelvis) * f).sum(1))
+        if not np.isfinite(d).any():
+            out[kind] = np.zeros(0, dtype=int)
+            continue
+        peaks, _ = find_peaks(np.nan_to_num(d, nan=-np.inf), distance=dist, prominence=min_prominence)
+        out[kind] = peaks[ok[peaks]].astype(int)
+    return out
+
+
+def time_normalise(signal: np.ndarray, times: np.ndarray, start: float, end: float, points: int = 101) -> np.ndarray:
+    """A (T, ...) signal resampled to ``points`` samples from ``start`` to ``end`` seconds (0-100 %
+    of a cycle), linearly; NaN where the cycle has untracked frames."""
+    signal = np.asarray(signal, dtype=np.float64)
+    t = np.linspace(start, end, points)
+    flat = signal.reshape(len(signal), -1)
+    inside = (times >= start - 1e-9) & (times <= end + 1e-9)
+    out = np.stack([np.interp(t, times, flat[:, k]) for k in range(flat.shape[1])], 1)
+    if not np.isfinite(flat[inside]).all():
+        out[:] = np.nan
+    return out.reshape((points,) + signal.shape[1:])
+
+
+def gait_cycles(events: dict[str, dict[str, np.ndarray]], times: np.ndarray, heels: dict[str, np.ndarray],
+                forward: np.ndarray) -> list[dict]:
+    """One record per stride (foot strike to the next strike of the same foot).
+
+    Args:
+        events: side (``left``/``right``) -> :func:`gait_events`' result.
+        times: (T,) seconds.
+        heels: side -> (T, 3) heel positions, metres.
+        forward: (T, 3) direction of progression.
+
+    Returns:
+        records with ``side``, ``cycle``, ``strike_frame``, ``next_strike_frame``, ``off_frame``
+        (None without a foot off inside), ``start_s``, ``end_s``, ``stride_time_s``,
+        ``stride_length_m`` (the heel's horizontal travel), ``stance_percent``,
+        ``speed_m_s``, and ``step_length_m`` (along the progression, from the other heel at
+        this strike; None when the other heel is not tracked there).
+    """
+    times = np.asarray(times, dtype=np.float64)
+    f = np.asarray(forward, dtype=np.float64).copy()
+    f[:, 2] = 0
+    f /= np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    out = []
+    for side in ("left", "right"):
+        if side not in events:
+            continue
+        ev = events[side]
+        other = heels.get("right" if side == "left" else "left")
+        s = np.asarray(ev["strike"], dtype=int)
+        for k in range(len(s) - 1):
+            a, b = int(s[k]), int(s[k + 1])
+            offs = [int(o) for o in ev["off"] if a < o < b]
+            h = heels[side]
+            stride = float(np.linalg.norm((h[b] - h[a])[:2]))
+            T = float(times[b] - times[a])
+            step = None
+            if other is not None and np.isfinite(other[a]).all():
+                step = float(((h[a] - other[a]) * f[a]).sum())
+            out.append({"side": side, "cycle": k, "strike_frame": a, "next_strike_frame": b,
+                        "off_frame": offs[0] if offs else None, "start_s": float(times[a]), "end_s": float(times[b]),
+                        "stride_time_s": T, "stride_length_m": stride,
+                        "stance_percent": 100.0 * (times[offs[0]] - times[a]) / T if offs else None,
+                        "speed_m_s": stride / T if T > 0 else None, "step_length_m": step})
+    return out
+
+
+def gait_summary(cycles: list[dict]) -> dict:
+    """Spatio-temporal parameters over the cycles: per side the means of stride time and length,
+    stance percentage, speed and step length, and the cadence (steps per minute, both feet)."""
+    out: dict = {}
+    for side in ("left", "right"):
+        cs = [c for c in cycles if c["side"] == side]
+        if not cs:
+            continue
+        mean = lambda k: (float(np.mean([c[k] for c in cs if c[k] is not None]))  # noqa: E731
+                          if any(c[k] is not None for c in cs) else None)
+        out[side] = {"cycles": len(cs), **{k: mean(k) for k in ("stride_time_s", "stride_length_m", "stance_percent",
+                                                                  "speed_m_s", "step_length_m")}}
+    st = [c["stride_time_s"] for c in cycles]
+    if st:
+        out["cadence_steps_per_min"] = float(2 * 60.0 / np.mean(st))
+    return out
+
+
+def gait_points(poses, rest_frames, rest_joints, foot_length: dict[str, float]) -> dict[str, np.ndarray]:
+    """The points the gait events need, from tracked poses: per side the heel (the ankle joint
+    centre) and the toe (``foot_length`` metres from it along the foot's long axis), the pelvis
+    (the midpoint of the hip joint centres) and the direction of progression (the pelvis's
+    anterior axis).
+
+    Args:
+        poses: (T, 15, 4, 4) world-from-rest segment transforms; rest_frames (15, 4, 4) and
+            rest_joints (14, 3) of the model.
+        foot_length: side -> metres from the ankle joint centre to the toe tip.
+
+    Returns:
+        ``left_heel``, ``left_toe``, ``right_heel``, ``right_toe``, ``pelvis``, ``forward``: (T, 3).
+    """
+    from .names import JOINT_INDEX
+
+    P = torch.as_tensor(np.asarray(poses), dtype=torch.float64)
+    F = segment_frames(P, torch.as_tensor(np.asarray(rest_frames), dtype=torch.float64)).numpy()
+    q = np.asarray(rest_joints, dtype=np.float64)
+    Pn = P.numpy()
+
+    def posed(seg: str, joint: str) -> np.ndarray:
+        A = Pn[:, SEGMENT_INDEX[seg]]
+        return A[:, :3, :3] @ q[JOINT_INDEX[joint]] + A[:, :3, 3]
+
+    out = {"pelvis": 0.5 * (posed("pelvis", "left_hip") + posed("pelvis", "right_hip")),
+           "forward": F[:, SEGMENT_INDEX["pelvis"], :3, 0]}
+    for side in ("left", "right"):
+        heel = posed(f"{side}_foot", f"{side}_ankle")
+        z = F[:, SEGMENT_INDEX[f"{side}_foot"], :3, 2]  # toe -> ankle
+        out[f"{side}_heel"] = heel
+        out[f"{side}_toe"] = heel - float(foot_length[side]) * z
+    return out

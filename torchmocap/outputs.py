@@ -6,7 +6,9 @@ Layout (see ``docs/run_folder.md``)::
                         flags: the frame's quality flags (check or check:camera, ;-separated)
     joint_centers.trc   OpenSim markers (Y up, metres)
     angles.csv          frame,time,joint,flexion,adduction,rotation (degrees)
-    angles.mot          OpenSim motion file of the same angles
+    angles.mot          OpenSim motion file of the same angles (our names: left_knee_flexion ...)
+    opensim_coordinates.mot  the angles as an OpenSim model's coordinates (hip_flexion_r, knee_angle_r ...)
+    segments.c3d        6-DOF segment frames as Plug-in Gait <SEG>O/A/L/P points, joint centres, angles
     segment_poses.npz   poses (T, 15, 4, 4), soft_poses, rest_joints (15, 3), valid (T,), times (T,), names
     report.json         per-frame residuals, joint mismatches, IoU per camera, warnings, timings
     report.md           the report with PNG plots (plots/)
@@ -14,6 +16,7 @@ Layout (see ``docs/run_folder.md``)::
     config.yaml         the resolved configuration (reproduces the run)
     subject.npz         the tracked body: shape coefficients, scale, rest joints (``--subject``)
     calibration_refined.toml  the turned cameras, when ``calibration.refine`` is on
+    run_complete.json   written last: the run is whole (``torchmocap run --resume``)
 """
 from __future__ import annotations
 
@@ -28,7 +31,8 @@ import torch
 from . import names
 from .config import save_config
 from .errors import TorchmocapError
-from .report import markdown_table, plot_joint_trajectories, plot_knee_angles, plot_series, write_json
+from .report import (markdown_table, plot_gait_cycles, plot_joint_panels, plot_knee_angles, plot_lower_limb_angles,
+                     plot_series, write_json)
 
 #: Written last, once every other file of the run folder is in place (:func:`write_run_complete`):
 #: ``torchmocap run --resume`` skips a capture whose run folder has it and redoes one that does not.
@@ -257,10 +261,90 @@ def heading_line(ev) -> str | None:
             f"{h['flipped_frames']} frame(s) facing away, {h['swapped_frames']} with left and right swapped")
 
 
+def write_segments_c3d_file(path: Path, result, model, fps: float) -> None:
+    """``segments.c3d``: every segment's anatomical frame (``poses @ model.rest_frames``) as
+    Plug-in Gait ``<SEG>O/A/L/P`` points, the joint centres and the lower-limb angles; untracked
+    frames are gaps."""
+    from .io.c3d import write_segments_c3d
+    from .kinematics import segment_frames
+
+    poses = torch.as_tensor(np.asarray(result.poses), dtype=torch.float64)
+    world = segment_frames(poses, model.rest_frames.detach().cpu().double()).numpy().copy()
+    world[~np.asarray(result.valid, dtype=bool)] = np.nan
+    frames = {s: world[:, k] for k, s in enumerate(names.SEGMENTS)}
+    jc = {j: result.joint_centers[:, k] for k, j in enumerate(names.JOINTS)}
+    write_segments_c3d(path, fps, frames, joint_centers=jc, angles=result.angles)
+
+
+GAIT_METHOD = ("Zeni et al. 2008 (Gait & Posture 27:710-714): foot strike at the heel's (ankle joint centre's) most "
+               "anterior, foot off at the toe's most posterior position relative to the pelvis (mid-hips), along the "
+               "pelvis's anterior axis")
+
+
+def gait_analysis(result, model) -> dict[str, Any]:
+    """Gait events, strides and spatio-temporal parameters of a run (:mod:`torchmocap.kinematics`).
+
+    Returns:
+        ``method``, ``events`` (side -> ``strike`` / ``off``: capture frames), ``cycles`` (one
+        record per stride, :func:`~torchmocap.kinematics.gait_cycles`, frames as capture frames),
+        ``summary`` (:func:`~torchmocap.kinematics.gait_summary`) and ``normalised`` (side ->
+        joint -> (cycles, 101, 3) degrees over 0-100 % of each stride; not for JSON).
+    """
+    from .kinematics import gait_cycles, gait_events, gait_points, gait_summary, time_normalise
+
+    valid = np.asarray(result.valid, dtype=bool)
+    poses = np.asarray(result.poses, dtype=np.float64).copy()
+    poses[~valid] = np.nan
+    rest = result.rest_joints if result.rest_joints is not None else model.joints.detach().cpu().numpy()
+    rf = model.rest_frames.detach().cpu().double().numpy()
+    verts = model.vertices.detach().cpu().double().numpy()
+    labels = model.labels.detach().cpu().numpy()
+    foot = {}
+    for side in ("left", "right"):
+        k = names.SEGMENT_INDEX[f"{side}_foot"]
+        o, z = rf[k, :3, 3], rf[k, :3, 2]  # origin at the ankle, Z from the toe to the ankle
+        foot[side] = float((-(verts[labels == k] - o) @ z).max())
+    pts = gait_points(poses, rf, rest, foot)
+    t = np.asarray(result.times, dtype=np.float64)
+    events = {s: gait_events(pts[f"{s}_heel"], pts[f"{s}_toe"], pts["pelvis"], pts["forward"], t)
+              for s in ("left", "right")}
+    cycles = gait_cycles(events, t, {s: pts[f"{s}_heel"] for s in ("left", "right")}, pts["forward"])
+    frames = np.asarray(result.report["frames"])
+    norm: dict[str, dict[str, np.ndarray]] = {}
+    for c in cycles:
+        for j in (f"{c['side']}_{x}" for x in ("hip", "knee", "ankle")):
+            if j in result.angles:
+                a = time_normalise(result.angles[j], t, c["start_s"], c["end_s"])
+                norm.setdefault(c["side"], {}).setdefault(j, []).append(a)
+        for k in ("strike_frame", "next_strike_frame", "off_frame"):
+            if c[k] is not None:
+                c[k] = int(frames[c[k]])
+    return {"method": GAIT_METHOD, "foot_length_m": foot,
+            "events": {s: {k: [int(frames[i]) for i in v] for k, v in e.items()} for s, e in events.items()},
+            "cycles": cycles, "summary": gait_summary(cycles),
+            "normalised": {s: {j: np.stack(v) for j, v in d.items()} for s, d in norm.items()}}
+
+
+GAIT_COLUMNS = ("side", "cycle", "strike_frame", "off_frame", "next_strike_frame", "start_s", "end_s",
+                "stride_time_s", "stride_length_m", "step_length_m", "stance_percent", "speed_m_s")
+
+
+def write_gait_csv(path: Path, cycles: list[dict[str, Any]]) -> None:
+    """``gait.csv``: one row per stride (:data:`GAIT_COLUMNS`), empty cells where a value is missing."""
+    import csv
+
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(GAIT_COLUMNS)
+        for c in cycles:
+            w.writerow(["" if c[k] is None else (f"{c[k]:.4f}" if isinstance(c[k], float) else c[k])
+                        for k in GAIT_COLUMNS])
+
+
 def write_run_folder(out: Path, result, config, capture=None, model=None, truth=None, pipeline=None) -> None:
     """Write every file of the run folder (see the module docstring)."""
     from .io.csv import write_angles_csv, write_joint_centers_csv
-    from .io.mot import write_mot
+    from .io.mot import write_mot, write_opensim_mot
     from .io.trc import write_trc
 
     rep = result.report
@@ -274,6 +358,9 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
         A = np.stack([result.angles[j] for j in ang_names], axis=1)
         write_angles_csv(out / "angles.csv", A, times, ang_names)
         write_mot(out / "angles.mot", A, times, ang_names)
+        write_opensim_mot(out / "opensim_coordinates.mot", result.angles, times)
+    if model is not None:
+        write_segments_c3d_file(out / "segments.c3d", result, model, fps)
     extra = {} if result.soft_poses is None else {"soft_poses": result.soft_poses, "rest_joints": result.rest_joints}
     np.savez_compressed(out / "segment_poses.npz", poses=result.poses, valid=result.valid, times=times,
                         frames=np.asarray(rep["frames"]), segments=np.array(names.SEGMENTS),
@@ -300,9 +387,15 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
                                             times=np.asarray(times), run=str(result.out or out))
         if "angles" in tr:  # the run's frames of the truth angles, for the knee plot
             truth_angles = {j: np.asarray(a)[frames] for j, a in tr["angles"].items()}
+    gait = None
+    if model is not None and result.angles:
+        gait = gait_analysis(result, model)
+        rep["gait"] = {k: v for k, v in gait.items() if k != "normalised"}
+        if gait["cycles"]:
+            write_gait_csv(out / "gait.csv", gait["cycles"])
     write_json(out / "report.json", rep)
     if config.output.plots:
-        write_report_md(out, result, truth_angles=truth_angles)
+        write_report_md(out, result, truth_angles=truth_angles, gait=gait)
 
 
 def body_line(m: dict) -> str:
@@ -327,7 +420,8 @@ def _volume_line(g: dict) -> str:
     return f"voxel size {g['voxel_size'] * 100:.3g} cm {where}{box}"
 
 
-def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | None = None) -> Path:
+def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | None = None,
+                    gait: dict[str, Any] | None = None) -> Path:
     """report.md with plots: residuals, IoU and joint mismatch over time, trajectories, knees
     (with ``truth_angles``, joint -> (T, 3) degrees on the run's frames, drawn dashed)."""
     rep = result.report
@@ -342,8 +436,11 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
     mm = {j: 1000 * np.asarray(v, dtype=float) for j, v in rep["joint_mismatch_m"].items()}
     plot_series(pdir / "joint_mismatch.png", t, mm, "mm", "soft-joint mismatch per joint", valid)
     ev = rep.get("evaluation")
-    plot_joint_trajectories(pdir / "joint_trajectories.png", t, result.joint_centers)
+    plot_joint_panels(pdir / "joint_trajectories.png", t, result.joint_centers, valid=valid)
+    flagged = np.isin(np.asarray(rep["frames"]), [f["frame"] for f in rep.get("frame_flags") or []])
     if result.angles:
+        plot_lower_limb_angles(pdir / "lower_limb_angles.png", t, result.angles, truth=truth_angles, valid=valid,
+                               flagged=flagged)
         plot_knee_angles(pdir / "knee_angles.png", t, result.angles, truth=truth_angles)
     lines = ["# torchmocap run report", "", f"- capture: `{rep['capture']}`",
              f"- frames: {len(t)} ({int(valid.sum())} tracked), {rep['fps']:.3g} fps, cameras: {', '.join(rep['cameras'])}",
@@ -398,7 +495,22 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
               "![joint mismatch](plots/joint_mismatch.png)", "", "## Joint centres", "",
               "![trajectories](plots/joint_trajectories.png)", ""]
     if result.angles:
-        lines += ["## Knee angles", "", "![knee angles](plots/knee_angles.png)", ""]
+        lines += ["## Joint angles", "", "Hips, knees and ankles, left (red) against right (green), degrees; grey: "
+                  "untracked frames, ticks along the bottom: flagged frames" +
+                  (", dashed: the truth" if truth_angles is not None else "") + ".", "",
+                  "![lower-limb angles](plots/lower_limb_angles.png)", "", "![knee angles](plots/knee_angles.png)", ""]
+    if gait is not None and gait["cycles"]:
+        plot_gait_cycles(pdir / "gait_cycles.png", gait["normalised"])
+        sm = gait["summary"]
+        grow = [{"side": side, "strides": sm[side]["cycles"], "stride time (s)": sm[side]["stride_time_s"],
+                 "stride length (m)": sm[side]["stride_length_m"], "step length (m)": sm[side]["step_length_m"],
+                 "stance (%)": sm[side]["stance_percent"], "speed (m/s)": sm[side]["speed_m_s"]}
+                for side in ("left", "right") if side in sm]
+        lines += ["## Gait", "", f"Events: {gait['method']}. Cadence {sm.get('cadence_steps_per_min', float('nan')):.1f} "
+                  "steps/min. Every stride is in `gait.csv`.", "", markdown_table(grow, floatfmt="{:.3g}"), "",
+                  "![gait cycles](plots/gait_cycles.png)", ""]
+    elif gait is not None:
+        lines += ["## Gait", "", "No full stride found (no foot strikes twice: not a walk, or too short).", ""]
     if ev:
         hl = heading_line(ev)
         lines += ["## Accuracy against ground truth", ""] + ([f"Heading: {hl}.", ""] if hl else []) + [

@@ -55,32 +55,149 @@ def plot_series(path: Path, times: np.ndarray, series: Mapping[str, np.ndarray],
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    if len(series) <= 12:
-        ax.legend(fontsize=7, ncol=min(len(series), 4))
+    if len(series) <= 16:
+        ax.legend(fontsize=6 if len(series) > 8 else 7, ncol=min(len(series), 5 if len(series) > 8 else 4))
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
     return path
 
 
-def plot_joint_trajectories(path: Path, times: np.ndarray, joints: np.ndarray,
-                            names: Sequence[str] = JOINTS, truth: np.ndarray | None = None) -> Path:
-    """x, y, z of every joint over time, (T, J, 3) in metres; truth dashed when given."""
+#: Lower-limb angle panels: joint -> the names of its three angles (kinematics' order and signs).
+ANGLE_AXES: dict[str, tuple[str, str, str]] = {
+    "hip": ("flexion (+) / extension", "adduction (+) / abduction", "internal (+) / external rotation"),
+    "knee": ("flexion (+) / extension", "varus (+) / valgus", "internal (+) / external rotation"),
+    "ankle": ("dorsiflexion (+) / plantarflexion", "eversion (+) / inversion, about the foot's axis",
+              "rotation (Plug-in Gait's third)"),
+}
+
+
+def _shade(ax, times: np.ndarray, valid: np.ndarray | None) -> None:
+    if valid is not None and (~valid).any():
+        half = 0.5 * (float(np.median(np.diff(times))) if len(times) > 1 else 1.0)
+        for t in times[~valid]:
+            ax.axvspan(t - half, t + half, color="0.5", alpha=0.2, lw=0)
+
+
+def plot_lower_limb_angles(path: Path | None, times: np.ndarray, angles: Mapping[str, np.ndarray],
+                           truth: Mapping[str, np.ndarray] | None = None, valid: np.ndarray | None = None,
+                           flagged: np.ndarray | None = None):
+    """Hip, knee and ankle angles in their three planes, left (red) against right (green), over
+    time: a 3 x 3 grid, degrees; the truth dashed when given; untracked frames shaded grey and
+    flagged ones marked along the bottom.
+
+    Args:
+        path: the PNG to write; None returns the matplotlib figure instead (for a notebook).
+        times: (T,) seconds.
+        angles: joint (``left_hip`` ...) -> (T, 3) degrees (flexion, adduction, rotation).
+        truth: the same for a reference, optional.
+        valid: (T,) tracked frames, optional.
+        flagged: (T,) frames with a quality flag, optional.
+    """
     plt = _plt()
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), dpi=110, sharex=True)
-    cmap = plt.get_cmap("tab20")
-    for a, axis in enumerate("xyz"):
-        ax = axes[a]
-        for j, n in enumerate(names):
-            ax.plot(times, joints[:, j, a], color=cmap(j % 20), lw=1.1, label=n if a == 0 else None)
-            if truth is not None:
-                ax.plot(times, truth[:, j, a], color=cmap(j % 20), lw=0.8, ls="--")
-        ax.set_ylabel(f"{axis} (m)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=6, ncol=5, loc="upper right")
-    axes[-1].set_xlabel("time (s)")
-    fig.suptitle("joint centres" + (" (dashed: truth)" if truth is not None else ""))
+    fig, axes = plt.subplots(3, 3, figsize=(12, 8), dpi=110, sharex=True)
+    for r, joint in enumerate(("hip", "knee", "ankle")):
+        for k in range(3):
+            ax = axes[r, k]
+            for side, color in (("left", "tab:red"), ("right", "tab:green")):
+                key = f"{side}_{joint}"
+                if key in angles:
+                    ax.plot(times, np.asarray(angles[key])[:, k], color=color, lw=1.3, label=side)
+                if truth is not None and key in truth:
+                    ax.plot(times, np.asarray(truth[key])[:, k], color=color, ls="--", lw=0.9, label=f"{side} truth")
+            _shade(ax, times, valid)
+            if flagged is not None and np.asarray(flagged).any():
+                f = np.asarray(flagged, dtype=bool)
+                ax.plot(times[f], np.full(int(f.sum()), ax.get_ylim()[0]), "|", color="k", ms=6,
+                        label="flagged" if (r, k) == (0, 0) else None)
+            ax.set_title(f"{joint}: {ANGLE_AXES[joint][k]}", fontsize=9)
+            ax.set_ylabel("deg")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+    for k in range(3):
+        axes[-1, k].set_xlabel("time (s)")
+    fig.suptitle("lower-limb joint angles (Grood–Suntay, Plug-in Gait signs)" +
+                 (" — dashed: truth" if truth is not None else ""))
     fig.tight_layout()
+    if path is None:
+        return fig
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_gait_cycles(path: Path | None, normalised: Mapping[str, Mapping[str, np.ndarray]]):
+    """Hip, knee and ankle angles over the gait cycle (0-100 %, foot strike to foot strike): each
+    side's mean over its strides with a ±1 SD band, left red, right green.
+
+    Args:
+        path: the PNG; None returns the figure.
+        normalised: side -> joint (``left_knee`` ...) -> (cycles, 101, 3) degrees.
+    """
+    plt = _plt()
+    fig, axes = plt.subplots(3, 3, figsize=(12, 8), dpi=110, sharex=True)
+    pct = np.linspace(0, 100, 101)
+    for r, joint in enumerate(("hip", "knee", "ankle")):
+        for k in range(3):
+            ax = axes[r, k]
+            for side, color in (("left", "tab:red"), ("right", "tab:green")):
+                a = normalised.get(side, {}).get(f"{side}_{joint}")
+                if a is None:
+                    continue
+                a = a[np.isfinite(a[:, :, k]).all(1)]
+                if not len(a):
+                    continue
+                m, sd = a[:, :, k].mean(0), a[:, :, k].std(0)
+                ax.plot(pct, m, color=color, lw=1.4, label=f"{side} (n = {len(a)})")
+                ax.fill_between(pct, m - sd, m + sd, color=color, alpha=0.2, lw=0)
+            ax.set_title(f"{joint}: {ANGLE_AXES[joint][k]}", fontsize=9)
+            ax.set_ylabel("deg")
+            ax.grid(alpha=0.3)
+            if ax.get_lines():
+                ax.legend(fontsize=7, loc="best")
+    for k in range(3):
+        axes[-1, k].set_xlabel("% gait cycle (foot strike to foot strike)")
+    fig.suptitle("joint angles over the gait cycle: mean ± 1 SD of each side's strides")
+    fig.tight_layout()
+    if path is None:
+        return fig
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_joint_panels(path: Path | None, times: np.ndarray, joints: np.ndarray, names: Sequence[str] = JOINTS,
+                      truth: np.ndarray | None = None, valid: np.ndarray | None = None):
+    """Each joint centre's x, y, z over time, one panel per joint (metres; truth dashed).
+
+    Args:
+        path: the PNG; None returns the figure.
+        joints: (T, J, 3) metres; truth the same, optional; valid (T,) optional.
+    """
+    plt = _plt()
+    J = len(names)
+    ncol = 2
+    nrow = (J + ncol - 1) // ncol
+    fig, axes = plt.subplots(nrow, ncol, figsize=(11, 1.9 * nrow), dpi=100, sharex=True, squeeze=False)
+    for j, n in enumerate(names):
+        ax = axes[j // ncol, j % ncol]
+        for a, (axis, color) in enumerate(zip("xyz", ("tab:blue", "tab:orange", "tab:purple"))):
+            ax.plot(times, joints[:, j, a], color=color, lw=1.1, label=axis)
+            if truth is not None:
+                ax.plot(times, truth[:, j, a], color=color, lw=0.8, ls="--", label=f"{axis} truth")
+        _shade(ax, times, valid)
+        ax.set_title(n, fontsize=9)
+        ax.set_ylabel("m")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, ncol=3 if truth is None else 6, loc="best")
+    for j in range(J, nrow * ncol):
+        axes[j // ncol, j % ncol].axis("off")
+    for k in range(ncol):
+        axes[-1, k].set_xlabel("time (s)")
+    fig.suptitle("joint centres, world frame (x, y horizontal, z up)" + (" — dashed: truth" if truth is not None else ""))
+    fig.tight_layout()
+    if path is None:
+        return fig
     fig.savefig(path)
     plt.close(fig)
     return path

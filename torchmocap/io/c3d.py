@@ -21,6 +21,8 @@ __all__ = [
     "read_c3d",
     "write_c3d",
     "pig_segment_frames",
+    "segment_frame_points",
+    "write_segments_c3d",
     "angles_from_c3d",
     "cli_angles",
     "PIG_SEGMENTS",
@@ -258,6 +260,73 @@ def pig_segment_frames(points: Mapping[str, np.ndarray], dtype=None, convert: bo
                 frame = frame @ fix
             out[seg] = frame
     return out
+
+
+def segment_frame_points(frames: Mapping[str, np.ndarray], axis_length: float = 0.1) -> dict[str, np.ndarray]:
+    """Plug-in Gait-style ``<SEG>O/A/L/P`` points of anatomical frames: the inverse of
+    :func:`pig_segment_frames`.
+
+    ``O`` is the frame's origin and ``A``, ``L``, ``P`` lie ``axis_length`` metres along its
+    anterior, left and proximal axes. The thorax and arm frames are turned back to Plug-in Gait's
+    own axes first, so that ``pig_segment_frames`` (which turns them to ours) gives the frames back.
+
+    Args:
+        frames: our segment name (``names.SEGMENTS``) -> (T, 4, 4) world anatomical frames
+            (metres; NaN = gap).
+        axis_length: metres.
+
+    Returns:
+        label (``PELO``, ``PELA``, ...) -> (T, 3) metres.
+    """
+    out: dict[str, np.ndarray] = {}
+    for seg, f in frames.items():
+        if seg not in PIG_SEGMENTS:
+            raise TorchmocapError(f"segment_frame_points: unknown segment {seg!r}")
+        f = np.asarray(f, dtype=np.float64)
+        if f.ndim != 3 or f.shape[1:] != (4, 4):
+            raise TorchmocapError(f"segment_frame_points: {seg}: expected (T, 4, 4) frames, got {f.shape}")
+        R, o = f[:, :3, :3], f[:, :3, 3]
+        if seg in _PIG_TO_OURS:  # the fixes are 180-degree turns: their own inverses
+            R = R @ np.asarray(_PIG_TO_OURS[seg], dtype=np.float64)
+        pre = PIG_SEGMENTS[seg]
+        out[pre + "O"] = o
+        for k, axis in enumerate("ALP"):
+            out[pre + axis] = o + axis_length * R[:, :, k]
+    return out
+
+
+def write_segments_c3d(path: str | Path, rate: float, frames: Mapping[str, np.ndarray],
+                       joint_centers: Mapping[str, np.ndarray] | None = None,
+                       angles: Mapping[str, np.ndarray] | None = None) -> list[str]:
+    """A C3D for Visual3D and C3D viewers: the segments' 6-DOF frames as Plug-in Gait
+    ``<SEG>O/A/L/P`` points (:func:`segment_frame_points`), the joint centres as points under our
+    joint names, and joint angles as Plug-in Gait angle points (``LKneeAngles``, ...).
+
+    ``torchmocap angles`` on this file computes the lower-limb angles from the stored frames
+    again (:func:`angles_from_c3d`).
+
+    Args:
+        path: output file.
+        rate: frames per second.
+        frames: our segment name -> (T, 4, 4) anatomical frames.
+        joint_centers: joint name -> (T, 3) metres, optional.
+        angles: our joint name (``left_knee``) -> (T, 3) degrees, optional.
+
+    Returns:
+        The point labels written.
+    """
+    points = segment_frame_points(frames)
+    for j, v in (joint_centers or {}).items():
+        if j in points:
+            raise TorchmocapError(f"{path}: joint name {j!r} clashes with a segment point label")
+        points[j] = np.asarray(v, dtype=np.float64)
+    ang = {}
+    for j, v in (angles or {}).items():
+        if j not in PIG_ANGLE_LABELS:
+            raise TorchmocapError(f"{path}: no Plug-in Gait angle label for joint {j!r}")
+        ang[PIG_ANGLE_LABELS[j]] = np.asarray(v, dtype=np.float64)
+    write_c3d(path, rate, points=points, angles=ang)
+    return list(points) + list(ang)
 
 
 def angles_from_c3d(path: str | Path, joints: Sequence[str] | None = None) -> list[tuple]:

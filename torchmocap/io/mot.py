@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import TorchmocapError
 from .csv import to_numpy
 
-__all__ = ["write_mot", "read_mot", "ANGLE_SUFFIXES"]
+__all__ = ["write_mot", "read_mot", "write_opensim_mot", "read_mot_columns", "opensim_coordinates", "ANGLE_SUFFIXES"]
 
 ANGLE_SUFFIXES = ("flexion", "adduction", "rotation")
 
@@ -110,3 +110,66 @@ def read_mot(path) -> tuple[np.ndarray, np.ndarray, list[str]]:
     cols = [index[f"{j}_{s}"] for j in names for s in ANGLE_SUFFIXES]
     angles = table[:, cols].reshape(len(rows), len(names), 3)
     return angles, table[:, 0].copy(), names
+
+
+def opensim_coordinates() -> dict:
+    """The shipped mapping from our joint angles to an OpenSim model's coordinates
+    (``torchmocap/data/opensim_coordinates.json``): ``model``, ``note`` and ``coordinates``, a list
+    of ``{"coordinate", "joint", "angle" (flexion | adduction | rotation), "sign"}``."""
+    import json
+    from importlib import resources
+
+    return json.loads(resources.files("torchmocap").joinpath("data/opensim_coordinates.json").read_text())
+
+
+def write_opensim_mot(path, angles: dict, times, name: str | None = None) -> list[str]:
+    """Write joint angles as an OpenSim coordinates file, each column named after the model's
+    coordinate (:func:`opensim_coordinates`: ``hip_flexion_r``, ``knee_angle_r``, ...), so that
+    it loads as a motion of that model.
+
+    Args:
+        path: output file.
+        angles: joint name -> (T, 3) degrees (flexion, adduction, rotation); joints the mapping
+            names but ``angles`` lacks are left out.
+        times: (T,) seconds.
+        name: the first header line, default the file name's stem.
+
+    Returns:
+        The coordinate columns written, in order.
+    """
+    t = to_numpy(times, "times")
+    cols, data = [], []
+    for c in opensim_coordinates()["coordinates"]:
+        if c["joint"] in angles:
+            a = to_numpy(angles[c["joint"]], f"angles[{c['joint']}]")
+            if a.shape != (t.shape[0], 3):
+                raise TorchmocapError(f"{path}: angles[{c['joint']}]: expected shape ({t.shape[0]}, 3), got {a.shape}")
+            cols.append(c["coordinate"])
+            data.append(float(c["sign"]) * a[:, ANGLE_SUFFIXES.index(c["angle"])])
+    if not cols:
+        raise TorchmocapError(f"{path}: none of the joints {sorted(angles)} has an OpenSim coordinate")
+    if not np.isfinite(t).all():
+        raise TorchmocapError(f"{path}: times must be finite")
+    columns = ["time", *cols]
+    lines = [name or Path(path).stem, "version=1", f"nRows={t.shape[0]}", f"nColumns={len(columns)}",
+             "inDegrees=yes", "endheader", "\t".join(columns)]
+    table = np.stack(data, axis=1)
+    for k in range(t.shape[0]):
+        lines.append("\t".join([f"{t[k]:.8f}"] + [_fmt(v) for v in table[k]]))
+    Path(path).write_text("\n".join(lines) + "\n")
+    return cols
+
+
+def read_mot_columns(path) -> tuple[np.ndarray, list[str]]:
+    """Any MOT/STO table: (T, K) values and the K column names (``time`` first)."""
+    path = Path(path)
+    lines = path.read_text().splitlines()
+    try:
+        end = next(i for i, ln in enumerate(lines) if ln.strip().lower() == "endheader")
+    except StopIteration:
+        raise TorchmocapError(f"{path}: no 'endheader' line; not an OpenSim MOT file") from None
+    columns = lines[end + 1].split()
+    rows = [[float(v) for v in ln.split()] for ln in lines[end + 2:] if ln.strip()]
+    if any(len(r) != len(columns) for r in rows):
+        raise TorchmocapError(f"{path}: ragged rows")
+    return np.asarray(rows, dtype=np.float64).reshape(len(rows), len(columns)), columns
