@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     losses, seen = [], []
     for epoch in range(a.epochs):
         sampler.set_epoch(epoch)
-        total, count, frames = torch.zeros(2, dtype=torch.float64), 0, []
+        total, frames = torch.zeros(2, dtype=torch.float64), []
         for batch in loader:
             if "poses" not in batch:
                 raise SystemExit("the captures have no poses: give synthetic captures or --runs")
