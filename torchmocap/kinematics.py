@@ -50,6 +50,7 @@ __all__ = [
     "gait_cycles",
     "gait_summary",
     "gait_points",
+    "pelvis_trunk_angles",
 ]
 
 LOWER_LIMB_JOINTS: tuple[str, ...] = (
@@ -549,3 +550,36 @@ def gait_points(poses, rest_frames, rest_joints, foot_length: dict[str, float]) 
         out[f"{side}_heel"] = heel
         out[f"{side}_toe"] = heel - float(foot_length[side]) * z
     return out
+
+
+def pelvis_trunk_angles(pelvis: torch.Tensor, trunk: torch.Tensor, heading: float | None = None) -> dict[str, torch.Tensor]:
+    """The pelvis against the floor and the trunk against the pelvis, in three planes.
+
+    The pelvis is expressed in a *progression frame*: Z up, X horizontal along ``heading`` (default
+    the circular mean of the pelvis's horizontal anterior axis over the frames, so that a walk's
+    pelvis rotation swings about 0), and the trunk in the pelvis frame; each is decomposed with
+    the same Y–X'–Z'' Cardan sequence as the joints (:func:`cardan_yxz`). Signs:
+
+    - pelvis: tilt (+ anterior: the pelvis's proximal axis leans forwards), obliquity (+ the left
+      side up: the proximal axis leans to the right), rotation (+ facing left of the progression:
+      the right side forwards);
+    - trunk: flexion (+ forwards), lateral bending (+ to the right), rotation (+ to the left).
+
+    Args:
+        pelvis, trunk: (T, 4, 4) or (T, 3, 3) world anatomical frames (X anterior, Y left, Z up).
+        heading: progression direction, radians from world X towards world Y; optional.
+
+    Returns:
+        ``pelvis`` and ``trunk``: (T, 3) degrees; NaN where a frame is NaN.
+    """
+    rp = _rotation_part(pelvis, "pelvis").to(torch.float64)
+    rt = _rotation_part(trunk, "trunk").to(device=rp.device, dtype=torch.float64)
+    if heading is None:
+        x = rp[..., :2, 0]
+        ok = torch.isfinite(x).all(-1)
+        heading = float(torch.atan2(x[ok, 1].sum(), x[ok, 0].sum())) if bool(ok.any()) else 0.0
+    c, s = math.cos(heading), math.sin(heading)
+    prog = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64, device=rp.device)
+    pel = torch.rad2deg(cardan_yxz(prog.T @ rp))
+    tru = torch.rad2deg(cardan_yxz(rp.transpose(-1, -2) @ rt))
+    return {"pelvis": pel, "trunk": tru}

@@ -32,7 +32,7 @@ from . import names
 from .config import save_config
 from .errors import TorchmocapError
 from .report import (markdown_table, plot_gait_cycles, plot_joint_panels, plot_knee_angles, plot_lower_limb_angles,
-                     plot_series, write_json)
+                     plot_pelvis_trunk_angles, plot_series, write_json)
 
 #: Written last, once every other file of the run folder is in place (:func:`write_run_complete`):
 #: ``torchmocap run --resume`` skips a capture whose run folder has it and redoes one that does not.
@@ -276,6 +276,32 @@ def write_segments_c3d_file(path: Path, result, model, fps: float) -> None:
     write_segments_c3d(path, fps, frames, joint_centers=jc, angles=result.angles)
 
 
+def pelvis_trunk(result, model) -> dict[str, Any]:
+    """The run's pelvis and trunk angles (:func:`~torchmocap.kinematics.pelvis_trunk_angles`):
+    ``pelvis`` and ``trunk`` (T, 3) degrees as lists (None on untracked frames), ``heading_deg``
+    and ``signs``."""
+    import math
+
+    from .kinematics import pelvis_trunk_angles, segment_frames
+
+    valid = np.asarray(result.valid, dtype=bool)
+    P = torch.as_tensor(np.asarray(result.poses), dtype=torch.float64).clone()
+    P[torch.as_tensor(~valid)] = float("nan")
+    F = segment_frames(P, model.rest_frames.detach().cpu().double())
+    pel, tru = F[:, names.SEGMENT_INDEX["pelvis"]], F[:, names.SEGMENT_INDEX["trunk"]]
+    x = pel[:, :2, 0]
+    ok = torch.isfinite(x).all(-1)
+    heading = float(torch.atan2(x[ok, 1].sum(), x[ok, 0].sum())) if bool(ok.any()) else 0.0
+    a = pelvis_trunk_angles(pel, tru, heading)
+
+    def rows(v: torch.Tensor) -> list:
+        return [None if not bool(torch.isfinite(r).all()) else [float(c) for c in r] for r in v]
+
+    return {"heading_deg": math.degrees(heading), "pelvis": rows(a["pelvis"]), "trunk": rows(a["trunk"]),
+            "signs": "Pelvis: tilt + anterior, obliquity + left side up, rotation + facing left; trunk: flexion + "
+                     "forwards, lateral bending + to the right, rotation + to the left (Y-X'-Z'' Cardan angles)."}
+
+
 GAIT_METHOD = ("Zeni et al. 2008 (Gait & Posture 27:710-714): foot strike at the heel's (ankle joint centre's) most "
                "anterior, foot off at the toe's most posterior position relative to the pelvis (mid-hips), along the "
                "pelvis's anterior axis")
@@ -387,6 +413,11 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
                                             times=np.asarray(times), run=str(result.out or out))
         if "angles" in tr:  # the run's frames of the truth angles, for the knee plot
             truth_angles = {j: np.asarray(a)[frames] for j, a in tr["angles"].items()}
+    pt = None
+    if model is not None:
+        pt = pelvis_trunk(result, model)
+        rep["pelvis_trunk_angles"] = {"heading_deg": pt["heading_deg"], "signs": pt["signs"],
+                                      "pelvis": pt["pelvis"], "trunk": pt["trunk"]}
     gait = None
     if model is not None and result.angles:
         gait = gait_analysis(result, model)
@@ -395,7 +426,7 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
             write_gait_csv(out / "gait.csv", gait["cycles"])
     write_json(out / "report.json", rep)
     if config.output.plots:
-        write_report_md(out, result, truth_angles=truth_angles, gait=gait)
+        write_report_md(out, result, truth_angles=truth_angles, gait=gait, pelvis_trunk=pt)
 
 
 def body_line(m: dict) -> str:
@@ -421,7 +452,7 @@ def _volume_line(g: dict) -> str:
 
 
 def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | None = None,
-                    gait: dict[str, Any] | None = None) -> Path:
+                    gait: dict[str, Any] | None = None, pelvis_trunk: dict[str, Any] | None = None) -> Path:
     """report.md with plots: residuals, IoU and joint mismatch over time, trajectories, knees
     (with ``truth_angles``, joint -> (T, 3) degrees on the run's frames, drawn dashed)."""
     rep = result.report
@@ -499,6 +530,14 @@ def write_report_md(out: Path, result, truth_angles: dict[str, np.ndarray] | Non
                   "untracked frames, ticks along the bottom: flagged frames" +
                   (", dashed: the truth" if truth_angles is not None else "") + ".", "",
                   "![lower-limb angles](plots/lower_limb_angles.png)", "", "![knee angles](plots/knee_angles.png)", ""]
+    if pelvis_trunk is not None:
+        plot_pelvis_trunk_angles(pdir / "pelvis_trunk_angles.png", t,
+                                 {k: np.array([r if r is not None else [np.nan] * 3 for r in pelvis_trunk[k]], float)
+                                  for k in ("pelvis", "trunk")}, valid)
+        lines += ["## Pelvis and trunk", "", f"The pelvis against the floor along the trial's mean heading "
+                  f"({pelvis_trunk['heading_deg']:.0f}° from world X), the trunk against the pelvis; degrees "
+                  f"(`report.json` `pelvis_trunk_angles`). {pelvis_trunk['signs']}", "",
+                  "![pelvis and trunk](plots/pelvis_trunk_angles.png)", ""]
     if gait is not None and gait["cycles"]:
         plot_gait_cycles(pdir / "gait_cycles.png", gait["normalised"])
         sm = gait["summary"]

@@ -126,6 +126,43 @@ def plot_lower_limb_angles(path: Path | None, times: np.ndarray, angles: Mapping
     return path
 
 
+PELVIS_TRUNK_AXES = {
+    "pelvis": ("tilt (+ anterior)", "obliquity (+ left side up)", "rotation (+ facing left)"),
+    "trunk": ("flexion (+ forwards)", "lateral bending (+ to the right)", "rotation (+ to the left)"),
+}
+
+
+def plot_pelvis_trunk_angles(path: Path | None, times: np.ndarray, angles: Mapping[str, np.ndarray],
+                             valid: np.ndarray | None = None):
+    """The pelvis against the progression frame and the trunk against the pelvis
+    (:func:`torchmocap.kinematics.pelvis_trunk_angles`), degrees, over time: a 2 x 3 grid.
+
+    Args:
+        path: the PNG; None returns the figure.
+        angles: ``pelvis`` and ``trunk`` -> (T, 3) degrees.
+    """
+    plt = _plt()
+    fig, axes = plt.subplots(2, 3, figsize=(12, 5.4), dpi=110, sharex=True)
+    for r, (seg, color) in enumerate((("pelvis", "tab:blue"), ("trunk", "tab:orange"))):
+        for k in range(3):
+            ax = axes[r, k]
+            ax.plot(times, np.asarray(angles[seg])[:, k], color=color, lw=1.3, label=seg)
+            _shade(ax, times, valid)
+            ax.set_title(f"{seg}: {PELVIS_TRUNK_AXES[seg][k]}", fontsize=9)
+            ax.set_ylabel("deg")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+    for k in range(3):
+        axes[-1, k].set_xlabel("time (s)")
+    fig.suptitle("pelvis (against the floor, along the trial's mean heading) and trunk (against the pelvis)")
+    fig.tight_layout()
+    if path is None:
+        return fig
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_gait_cycles(path: Path | None, normalised: Mapping[str, Mapping[str, np.ndarray]]):
     """Hip, knee and ankle angles over the gait cycle (0-100 %, foot strike to foot strike): each
     side's mean over its strides with a ±1 SD band, left red, right green.
