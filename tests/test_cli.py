@@ -124,6 +124,14 @@ def case_run(request, tmp_path, variant):
     cfg = load_config(out / "config.yaml")
     assert cfg.hull.voxel_size == 0.02 and cfg.track.refine.passes == 0 and cfg.body.num_points == 1500
     assert not (out / "overlays").exists() and not (out / "plots").exists()  # output.overlays/plots=false
+    # the animated body opens in trimesh, with one animation key per frame
+    import trimesh
+
+    from torchmocap.io.gltf import read_glb_json
+
+    assert len(trimesh.load(out / "body.glb").geometry) == 1
+    doc, _ = read_glb_json(out / "body.glb")
+    assert {doc["accessors"][s["input"]]["count"] for s in doc["animations"][0]["samplers"]} == {T}
 
 
 def case_evaluate(request, tmp_path, variant):

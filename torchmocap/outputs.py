@@ -9,6 +9,8 @@ Layout (see ``docs/run_folder.md``)::
     angles.mot          OpenSim motion file of the same angles (our names: left_knee_flexion ...)
     opensim_coordinates.mot  the angles as an OpenSim model's coordinates (hip_flexion_r, knee_angle_r ...)
     segments.c3d        6-DOF segment frames as Plug-in Gait <SEG>O/A/L/P points, joint centres, angles
+    body.glb            the tracked body as an animated, skinned glTF binary
+    gait.csv            one row per stride (a walk only): events, stride and step length, stance %, speed
     segment_poses.npz   poses (T, 15, 4, 4), soft_poses, rest_joints (15, 3), valid (T,), times (T,), names
     report.json         per-frame residuals, joint mismatches, IoU per camera, warnings, timings
     report.md           the report with PNG plots (plots/)
@@ -367,6 +369,20 @@ def write_gait_csv(path: Path, cycles: list[dict[str, Any]]) -> None:
                         for k in GAIT_COLUMNS])
 
 
+def write_body_glb(path: Path, result, model, skinning: bool = True) -> None:
+    """``body.glb``: the tracked body animated by the run's poses (:func:`torchmocap.io.gltf.write_glb`),
+    skinned as the tracker posed it (``track.terms.skinning``; else each vertex rigid with its segment)."""
+    from .io.gltf import write_glb
+
+    w = model.skin_weights.detach().cpu().double().numpy()
+    if not skinning:
+        w = np.zeros_like(w)
+        w[np.arange(len(w)), model.labels.detach().cpu().numpy()] = 1.0
+    write_glb(path, model.vertices.detach().cpu().numpy(), model.faces.detach().cpu().numpy(), w,
+              model.rest_frames[:, :3, 3].detach().cpu().numpy(), np.asarray(result.poses), np.asarray(result.times),
+              names.SEGMENTS, valid=result.valid)
+
+
 def write_run_folder(out: Path, result, config, capture=None, model=None, truth=None, pipeline=None) -> None:
     """Write every file of the run folder (see the module docstring)."""
     from .io.csv import write_angles_csv, write_joint_centers_csv
@@ -387,6 +403,8 @@ def write_run_folder(out: Path, result, config, capture=None, model=None, truth=
         write_opensim_mot(out / "opensim_coordinates.mot", result.angles, times)
     if model is not None:
         write_segments_c3d_file(out / "segments.c3d", result, model, fps)
+        if np.asarray(result.valid, dtype=bool).any():
+            write_body_glb(out / "body.glb", result, model, skinning=config.track.terms.skinning)
     extra = {} if result.soft_poses is None else {"soft_poses": result.soft_poses, "rest_joints": result.rest_joints}
     np.savez_compressed(out / "segment_poses.npz", poses=result.poses, valid=result.valid, times=times,
                         frames=np.asarray(rep["frames"]), segments=np.array(names.SEGMENTS),

@@ -1,4 +1,4 @@
-"""File exports and imports: CSV, OpenSim TRC/MOT, C3D (ezc3d) and BVH.
+"""File exports and imports: CSV, OpenSim TRC/MOT, C3D (ezc3d), BVH and glTF (GLB, write only).
 
 Each format lives in its own submodule (``torchmocap.io.csv``, ``.trc``, ``.mot``, ``.c3d``,
 ``.bvh``) with a writer and a reader; missing frames (NaN) are written as the format's gaps and
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["csv", "trc", "mot", "c3d", "bvh"]
+__all__ = ["csv", "trc", "mot", "c3d", "bvh", "gltf"]
 
 
 def __getattr__(name: str):
