@@ -55,7 +55,11 @@ def main(argv=None) -> int:
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:
-        dist.init_process_group("gloo")
+        import datetime
+
+        # a collective that waits longer than this raises (and torchrun stops both ranks) instead of
+        # hanging: the toy's steps take well under a second
+        dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=120))
     rank = dist.get_rank() if world > 1 else 0
     torch.manual_seed(a.seed)
 

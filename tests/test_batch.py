@@ -38,12 +38,24 @@ def _env() -> dict:
     return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
-def _torchrun(*args, timeout: float = 600) -> subprocess.CompletedProcess:
-    """``torchrun --standalone --nproc_per_node=2 ARGS`` (torch's launcher, as a user runs it)."""
+def _torchrun(*args, timeout: float = 300, retry: bool = False) -> subprocess.CompletedProcess:
+    """``torchrun --standalone --nproc_per_node=2 ARGS`` (torch's launcher, as a user runs it).
+
+    ``retry``: launch once more if the first launch hangs past ``timeout`` or fails. Once, in a
+    fresh-clone CI run, the DDP toy's launch hung for 600 s, after the batch tests' launches, and
+    passed alone in 21 s in the same environment; the second launch must succeed on its own.
+    """
     exe = shutil.which("torchrun") or str(Path(sys.executable).parent / "torchrun")
     launcher = [exe] if Path(exe).is_file() else [sys.executable, "-m", "torch.distributed.run"]
-    return subprocess.run([*launcher, "--standalone", "--nproc_per_node=2", *map(str, args)], capture_output=True,
-                          text=True, env=_env(), timeout=timeout)
+    cmd = [*launcher, "--standalone", "--nproc_per_node=2", *map(str, args)]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=timeout)
+        if r.returncode == 0 or not retry:
+            return r
+    except subprocess.TimeoutExpired:
+        if not retry:
+            raise
+    return subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -236,7 +248,7 @@ def test_distributed_sampler_and_ddp_train_as_one_process(captures, tmp_path):
     one = subprocess.run([sys.executable, script, *map(str, args), "--batch-size", "8", "--out", tmp_path / "one.json"],
                          capture_output=True, text=True, env=_env(), timeout=600)
     assert one.returncode == 0, one.stderr[-3000:]
-    r = _torchrun(script, *args, "--batch-size", 4, "--out", tmp_path / "two.json")
+    r = _torchrun(script, *args, "--batch-size", 4, "--out", tmp_path / "two.json", retry=True)
     assert r.returncode == 0, r.stderr[-3000:]
     a = json.loads((tmp_path / "one.json").read_text())
     b = json.loads((tmp_path / "two.json").read_text())
