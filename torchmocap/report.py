@@ -72,6 +72,17 @@ ANGLE_AXES: dict[str, tuple[str, str, str]] = {
 }
 
 
+def _save_or_return(fig, path: Path | None):
+    """Lay ``fig`` out; return it when ``path`` is None (a notebook), else write the PNG, close the
+    figure and return ``path``."""
+    fig.tight_layout()
+    if path is None:
+        return fig
+    fig.savefig(path)
+    _plt().close(fig)
+    return path
+
+
 def _shade(ax, times: np.ndarray, valid: np.ndarray | None) -> None:
     if valid is not None and (~valid).any():
         half = 0.5 * (float(np.median(np.diff(times))) if len(times) > 1 else 1.0)
@@ -118,12 +129,7 @@ def plot_lower_limb_angles(path: Path | None, times: np.ndarray, angles: Mapping
         axes[-1, k].set_xlabel("time (s)")
     fig.suptitle("lower-limb joint angles (Grood–Suntay, Plug-in Gait signs)" +
                  (" — dashed: truth" if truth is not None else ""))
-    fig.tight_layout()
-    if path is None:
-        return fig
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_or_return(fig, path)
 
 
 PELVIS_TRUNK_AXES = {
@@ -155,12 +161,7 @@ def plot_pelvis_trunk_angles(path: Path | None, times: np.ndarray, angles: Mappi
     for k in range(3):
         axes[-1, k].set_xlabel("time (s)")
     fig.suptitle("pelvis (against the floor, along the trial's mean heading) and trunk (against the pelvis)")
-    fig.tight_layout()
-    if path is None:
-        return fig
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_or_return(fig, path)
 
 
 def plot_gait_cycles(path: Path | None, normalised: Mapping[str, Mapping[str, np.ndarray]]):
@@ -195,12 +196,7 @@ def plot_gait_cycles(path: Path | None, normalised: Mapping[str, Mapping[str, np
     for k in range(3):
         axes[-1, k].set_xlabel("% gait cycle (foot strike to foot strike)")
     fig.suptitle("joint angles over the gait cycle: mean ± 1 SD of each side's strides")
-    fig.tight_layout()
-    if path is None:
-        return fig
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_or_return(fig, path)
 
 
 def plot_joint_panels(path: Path | None, times: np.ndarray, joints: np.ndarray, names: Sequence[str] = JOINTS,
@@ -232,12 +228,7 @@ def plot_joint_panels(path: Path | None, times: np.ndarray, joints: np.ndarray, 
     for k in range(ncol):
         axes[-1, k].set_xlabel("time (s)")
     fig.suptitle("joint centres, world frame (x, y horizontal, z up)" + (" — dashed: truth" if truth is not None else ""))
-    fig.tight_layout()
-    if path is None:
-        return fig
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_or_return(fig, path)
 
 
 def plot_knee_angles(path: Path, times: np.ndarray, angles: Mapping[str, np.ndarray],
